@@ -1,0 +1,150 @@
+"""The native ``.lsm.h5`` format: one self-describing, versioned HDF5 file per map.
+
+Schema (docs/format.md is the reference):
+
+root attributes: format = "lsm-inspector-map", format_version = 1, cell_size (float64, m),
+origin (float64 (3,), m), method, encoder, label_set, scene (str), sources (JSON list of str),
+simulated (bool), extra (JSON object), created_by (str).
+datasets: indices int32 (N, 3); features float16|float32 (N, D), contiguous (no chunking,
+no compression) so it can be read in one pass or memory-mapped; optional labels int16 (N,),
+instances int32 (N,), rgb uint8 (N, 3), weights float32 (N,).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import h5py
+import numpy as np
+
+from ..errors import LSMError
+from ..latent_map import LatentMap, MapMeta
+from .atomic import atomic_path
+
+FORMAT = "lsm-inspector-map"
+FORMAT_VERSION = 1
+SUFFIX = ".lsm.h5"
+OPTIONAL = {"labels": np.int16, "instances": np.int32, "rgb": np.uint8, "weights": np.float32}
+
+Progress = Callable[[float, str], object] | None
+
+
+def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> Path:
+    """Write ``m`` to ``path`` atomically (temporary name, then rename). Returns the path."""
+    path = Path(path)
+    from .. import __version__
+
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", libver="latest") as h:
+            a = h.attrs
+            a["format"] = FORMAT
+            a["format_version"] = FORMAT_VERSION
+            a["cell_size"] = float(m.cell_size)
+            a["origin"] = np.asarray(m.origin, dtype=np.float64)
+            a["method"] = m.meta.method
+            a["encoder"] = m.meta.encoder
+            a["label_set"] = m.meta.label_set
+            a["scene"] = m.meta.scene
+            a["sources"] = json.dumps(list(m.meta.sources))
+            a["simulated"] = bool(m.meta.simulated)
+            a["extra"] = json.dumps(m.meta.extra, sort_keys=True)
+            a["created_by"] = f"lsm-inspector {__version__}"
+            h.create_dataset("indices", data=m.indices.astype(np.int32))
+            f = h.create_dataset("features", shape=m.features.shape, dtype=m.features.dtype)
+            step = max(1, (64 << 20) // max(1, m.features.shape[1] * m.features.itemsize))
+            for s in range(0, m.n, step):
+                f[s:s + step] = m.features[s:s + step]
+                if progress:
+                    progress(min(1.0, (s + step) / m.n), "writing features")
+            for name, dt in OPTIONAL.items():
+                v = getattr(m, name)
+                if v is not None:
+                    h.create_dataset(name, data=np.asarray(v, dtype=dt))
+    return path
+
+
+def _attr(h, path, name, kind=str, default=None):
+    if name not in h.attrs:
+        if default is not None:
+            return default
+        raise LSMError(f"missing attribute {name!r}", path=path, field=name)
+    v = h.attrs[name]
+    if isinstance(v, bytes):
+        v = v.decode()
+    try:
+        if kind is str:
+            return str(v)
+        if kind is float:
+            return float(v)
+        if kind is bool:
+            return bool(v)
+        if kind == "vec3":
+            arr = np.asarray(v, dtype=np.float64).reshape(3)
+            return arr
+        if kind == "json":
+            return json.loads(v)
+    except (TypeError, ValueError) as e:
+        raise LSMError(f"attribute {name!r} is malformed ({e})", path=path, field=name) from None
+    return v
+
+
+def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
+    """Read a ``.lsm.h5`` map.
+
+    Features are read straight into one preallocated array (no intermediate copies), or with
+    ``mmap=True`` memory-mapped from the file, so a 1 GB matrix needs about 1 GB of memory.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise LSMError("no such file", path=path)
+    try:
+        h = h5py.File(path, "r")
+    except OSError as e:
+        raise LSMError(f"not a readable HDF5 file ({e.__class__.__name__}: {e}); "
+                       f"expected a {SUFFIX} map", path=path) from None
+    try:
+        with h:
+            fmt = _attr(h, path, "format", default="?")
+            if fmt != FORMAT:
+                raise LSMError(f"attribute 'format' is {fmt!r}, expected {FORMAT!r} (is this a VLMaps or "
+                               f"OpenScene file? use `lsm import`)", path=path, field="format")
+            ver = int(h.attrs.get("format_version", -1))
+            if ver != FORMAT_VERSION:
+                raise LSMError(f"format_version {ver} is not supported (expected {FORMAT_VERSION})",
+                               path=path, field="format_version")
+            for name in ("indices", "features"):
+                if name not in h or not isinstance(h[name], h5py.Dataset):
+                    raise LSMError("missing dataset", path=path, field=name)
+            fd = h["features"]
+            if fd.ndim != 2 or fd.dtype not in (np.float16, np.float32):
+                raise LSMError(f"expected float16/float32 (N, D), got {fd.dtype} {fd.shape}",
+                               path=path, field="features")
+            if mmap and fd.id.get_offset() is not None and fd.chunks is None and fd.compression is None:
+                features = np.memmap(path, dtype=fd.dtype, mode="r", offset=fd.id.get_offset(), shape=fd.shape)
+            else:
+                features = np.empty(fd.shape, dtype=fd.dtype)
+                if features.size:
+                    fd.read_direct(features)
+            arrays = {"indices": h["indices"][()]}
+            for name in OPTIONAL:
+                if name in h:
+                    arrays[name] = h[name][()]
+            meta = MapMeta(
+                method=_attr(h, path, "method"),
+                encoder=_attr(h, path, "encoder"),
+                label_set=_attr(h, path, "label_set", default="mpcat40"),
+                scene=_attr(h, path, "scene", default=path.name.removesuffix(SUFFIX)),
+                sources=tuple(_attr(h, path, "sources", "json", default="[]")),
+                simulated=_attr(h, path, "simulated", bool, default=False),
+                extra=_attr(h, path, "extra", "json", default="{}"),
+            )
+            cell = _attr(h, path, "cell_size", float)
+            origin = _attr(h, path, "origin", "vec3")
+    except LSMError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
+    return LatentMap(arrays["indices"], features, cell, origin, arrays.get("labels"), arrays.get("instances"),
+                     arrays.get("rgb"), arrays.get("weights"), meta, path)

@@ -1,0 +1,314 @@
+"""LatentMap: the one map type that crosses every boundary of LSM Inspector."""
+
+from __future__ import annotations
+
+import threading
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import LSMError
+from .labels import LabelSet, get_label_set
+
+# Rows per chunk when converting features: 16k x 768 x 4 B = 48 MB of float32 at a time.
+CHUNK_ROWS = 16384
+
+
+@dataclass
+class MapMeta:
+    """What produced a map and where it came from."""
+
+    method: str = "unknown"
+    encoder: str = "unknown"
+    label_set: str = "mpcat40"
+    scene: str = "unnamed"
+    sources: tuple[str, ...] = ()
+    simulated: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(eq=False)
+class LatentMap:
+    """A voxel map whose occupied voxels carry raw visual-language features.
+
+    Arrays (N voxels, D feature dimensions):
+
+    - ``indices``: (N, 3) int32 integer grid indices, unique rows.
+    - ``features``: (N, D) float16 or float32, stored exactly as the mapping method produced them
+      (not normalised). Score by cosine; zero rows have similarity 0 with everything.
+    - ``labels``: optional (N,) int16 ground-truth ids of ``meta.label_set`` (mpcat40).
+    - ``instances``: optional (N,) int32 instance ids, -1 = none.
+    - ``rgb``: optional (N, 3) uint8.
+    - ``weights``: optional (N,) float32 observation weights (used when re-voxelising).
+
+    The metric centre of voxel i is ``origin + (indices[i] + 0.5) * cell_size``.
+    """
+
+    indices: np.ndarray
+    features: np.ndarray
+    cell_size: float
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    labels: np.ndarray | None = None
+    instances: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    meta: MapMeta = field(default_factory=MapMeta)
+    path: Path | None = None
+    validate: bool = True
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self._norms: np.ndarray | None = None
+        self._unit: np.ndarray | None = None
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+        self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
+        self.cell_size = float(self.cell_size)
+        if self.validate:
+            self._check()
+
+    # ------------------------------------------------------------------ validation
+    def _err(self, fld: str, msg: str) -> LSMError:
+        return LSMError(msg, path=self.path, field=fld)
+
+    def _check(self) -> None:
+        idx, f = self.indices, self.features
+        if not isinstance(idx, np.ndarray) or idx.ndim != 2 or idx.shape[1] != 3:
+            raise self._err("indices", f"expected an integer array (N, 3), got shape {getattr(idx, 'shape', None)}")
+        if not np.issubdtype(idx.dtype, np.integer):
+            raise self._err("indices", f"expected integers, got {idx.dtype}")
+        if idx.dtype != np.int32:
+            if idx.size and (idx.min() < np.iinfo(np.int32).min or idx.max() > np.iinfo(np.int32).max):
+                raise self._err("indices", "values do not fit in int32")
+            self.indices = idx = idx.astype(np.int32)
+        n = idx.shape[0]
+        if n == 0:
+            raise self._err("indices", "the map has no voxels (N = 0)")
+        if not isinstance(f, np.ndarray) or f.ndim != 2 or f.shape[0] != n:
+            raise self._err("features", f"expected (N={n}, D), got shape {getattr(f, 'shape', None)}")
+        if f.dtype not in (np.float16, np.float32):
+            if np.issubdtype(f.dtype, np.floating):
+                self.features = f = f.astype(np.float32)
+            else:
+                raise self._err("features", f"expected float16 or float32, got {f.dtype}")
+        if f.shape[1] < 1:
+            raise self._err("features", "feature dimension D is 0")
+        if not (self.cell_size > 0 and np.isfinite(self.cell_size)):
+            raise self._err("cell_size", f"expected a positive number of metres, got {self.cell_size}")
+        if not np.all(np.isfinite(self.origin)):
+            raise self._err("origin", "expected 3 finite numbers")
+        # NaN / Inf, and norms in one chunked pass
+        norms = self.norms  # raises on non-finite rows
+        if not np.any(norms > 0):
+            raise self._err("features", "every feature vector is zero; nothing can be queried")
+        self.labels = self._opt(self.labels, "labels", (n,), np.int16, integer=True)
+        if self.labels is not None and self.labels.size:
+            ls = self.label_set
+            lo, hi = int(self.labels.min()), int(self.labels.max())
+            if lo < 0 or hi >= len(ls):
+                raise self._err("labels", f"ids must be in 0..{len(ls) - 1} ({ls.name}), got {lo}..{hi}")
+        self.instances = self._opt(self.instances, "instances", (n,), np.int32, integer=True)
+        self.rgb = self._opt(self.rgb, "rgb", (n, 3), np.uint8, integer=True)
+        self.weights = self._opt(self.weights, "weights", (n,), np.float32, integer=False)
+        if self.weights is not None and not np.all(np.isfinite(self.weights)):
+            raise self._err("weights", "contains NaN or Inf")
+        # unique voxels
+        vol, off = self.grid
+        if int((vol >= 0).sum()) != n:
+            raise self._err("indices", "duplicate voxel indices (every occupied voxel must appear once)")
+
+    def _opt(self, a, name, shape, dtype, *, integer: bool):
+        if a is None:
+            return None
+        a = np.asarray(a)
+        if a.ndim == 2 and len(shape) == 1 and a.shape[1] == 1:
+            a = a[:, 0]
+        if a.shape != shape:
+            raise self._err(name, f"expected shape {shape}, got {a.shape}")
+        if integer and not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.bool_)):
+            if name == "rgb" and np.issubdtype(a.dtype, np.floating):
+                if not np.all(np.isfinite(a)):
+                    raise self._err(name, "contains NaN or Inf")
+                scale = 255.0 if a.size and a.max() <= 1.0 else 1.0
+                return np.clip(np.rint(a * scale), 0, 255).astype(np.uint8)
+            raise self._err(name, f"expected integers, got {a.dtype}")
+        if a.dtype != dtype:
+            if integer and a.size:
+                info = np.iinfo(dtype)
+                if a.min() < info.min or a.max() > info.max:
+                    raise self._err(name, f"values {a.min()}..{a.max()} do not fit in {np.dtype(dtype).name}")
+            a = a.astype(dtype)
+        return a
+
+    # ------------------------------------------------------------------ basic properties
+    @property
+    def n(self) -> int:
+        return int(self.indices.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.features.shape[1])
+
+    @property
+    def label_set(self) -> LabelSet:
+        return get_label_set(self.meta.label_set)
+
+    @property
+    def name(self) -> str:
+        """Short display name: scene / method / cell size."""
+        return f"{self.meta.scene}/{self.meta.method}/{self.cell_size:g}m"
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(N, 3) float64 metric voxel centres."""
+        return self.origin + (self.indices.astype(np.float64) + 0.5) * self.cell_size
+
+    @property
+    def bits(self) -> int:
+        """Map size in bits: N * D * bits per stored value."""
+        return self.n * self.dim * self.features.dtype.itemsize * 8
+
+    # ------------------------------------------------------------------ features
+    @property
+    def norms(self) -> np.ndarray:
+        """(N,) float32 L2 norms of the raw features (computed once, chunked)."""
+        if self._norms is None:
+            with self._lock:
+                if self._norms is None:
+                    out = np.empty(self.n, np.float32)
+                    for s, chunk in _chunks32(self.features):
+                        nrm = torch.linalg.vector_norm(chunk, dim=1)
+                        if not torch.isfinite(nrm).all():
+                            bad = s + int(torch.nonzero(~torch.isfinite(nrm))[0, 0])
+                            raise self._err("features", f"row {bad} contains NaN or Inf")
+                        out[s:s + len(chunk)] = nrm.numpy()
+                    self._norms = out
+        return self._norms
+
+    @property
+    def n_zero_features(self) -> int:
+        return int((self.norms == 0).sum())
+
+    @property
+    def unit_features(self) -> np.ndarray:
+        """(N, D) float32 L2-normalised features (zero rows stay zero); computed once, chunked."""
+        if self._unit is None:
+            norms = self.norms
+            with self._lock:
+                if self._unit is None:
+                    out = np.empty(self.features.shape, np.float32)
+                    for s, chunk in _chunks32(self.features):
+                        nn = torch.from_numpy(norms[s:s + len(chunk)]).clamp_min(1e-30)[:, None]
+                        out[s:s + len(chunk)] = (chunk / nn).numpy()
+                    self._unit = out
+        return self._unit
+
+    def dot(self, vectors: np.ndarray) -> np.ndarray:
+        """Raw features times ``vectors`` (D,) or (D, K): float32 result (N,) or (N, K).
+
+        Float16 features are converted to float32 in chunks (never a float16 GEMM).
+        """
+        v = np.ascontiguousarray(vectors, dtype=np.float32)
+        if v.shape[0] != self.dim:
+            raise LSMError(f"vector dimension {v.shape[0]} does not match the map's feature dimension {self.dim}",
+                           path=self.path, field="features")
+        vt = torch.from_numpy(v)
+        out = np.empty((self.n,) + v.shape[1:], np.float32)
+        ot = torch.from_numpy(out)
+        for s, chunk in _chunks32(self.features):
+            torch.matmul(chunk, vt, out=ot[s:s + len(chunk)])
+        return out
+
+    def cosine(self, vectors: np.ndarray) -> np.ndarray:
+        """Cosine similarity of every voxel with unit ``vectors`` (D,) or (D, K); zero rows give 0."""
+        d = self.dot(vectors)
+        inv = np.where(self.norms > 0, 1.0 / np.maximum(self.norms, 1e-30), 0.0).astype(np.float32)
+        return d * (inv if d.ndim == 1 else inv[:, None])
+
+    # ------------------------------------------------------------------ grid
+    @property
+    def grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """(volume, offset): dense int32 volume over the bounding box, -1 empty, else the voxel row;
+        voxel i sits at ``volume[tuple(indices[i] - offset)]``."""
+        if self._grid is None:
+            with self._lock:
+                if self._grid is None:
+                    off = self.indices.min(axis=0)
+                    shape = tuple((self.indices.max(axis=0) - off + 1).tolist())
+                    cells = int(np.prod(shape, dtype=np.int64))
+                    if cells > 2_000_000_000:
+                        raise self._err("indices", f"bounding box of {shape} cells is too large for a dense grid")
+                    vol = np.full(shape, -1, dtype=np.int32)
+                    loc = self.indices - off
+                    vol[loc[:, 0], loc[:, 1], loc[:, 2]] = np.arange(self.n, dtype=np.int32)
+                    self._grid = (vol, off)
+        return self._grid
+
+    def lookup(self, indices: np.ndarray) -> np.ndarray:
+        """Row of each given grid index (M, 3), -1 where no voxel is occupied."""
+        vol, off = self.grid
+        loc = np.asarray(indices, dtype=np.int64) - off
+        inside = np.all((loc >= 0) & (loc < np.array(vol.shape)), axis=1)
+        out = np.full(len(loc), -1, dtype=np.int32)
+        out[inside] = vol[loc[inside, 0], loc[inside, 1], loc[inside, 2]]
+        return out
+
+    def to_dense(self, values: np.ndarray, fill=0) -> np.ndarray:
+        """Scatter per-voxel ``values`` (N,) into the dense bounding-box volume."""
+        vol, off = self.grid
+        out = np.full(vol.shape, fill, dtype=np.asarray(values).dtype)
+        loc = self.indices - off
+        out[loc[:, 0], loc[:, 1], loc[:, 2]] = values
+        return out
+
+    def from_dense(self, volume: np.ndarray) -> np.ndarray:
+        """Read a dense bounding-box volume back on occupied voxels only."""
+        _, off = self.grid
+        loc = self.indices - off
+        return volume[loc[:, 0], loc[:, 1], loc[:, 2]]
+
+    # ------------------------------------------------------------------ misc
+    def label_counts(self) -> dict[str, int]:
+        if self.labels is None:
+            return {}
+        ls = self.label_set
+        cnt = np.bincount(self.labels.astype(np.int64), minlength=len(ls))
+        return {ls.names[i]: int(c) for i, c in enumerate(cnt) if c}
+
+    def subset(self, rows: np.ndarray) -> "LatentMap":
+        """A new map with the given rows (bool mask or indices)."""
+        pick = lambda a: None if a is None else a[rows]
+        return LatentMap(self.indices[rows], np.ascontiguousarray(self.features[rows]), self.cell_size,
+                         self.origin.copy(), pick(self.labels), pick(self.instances), pick(self.rgb),
+                         pick(self.weights), replace(self.meta), None)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path) if self.path else None,
+            "scene": self.meta.scene,
+            "method": self.meta.method,
+            "encoder": self.meta.encoder,
+            "dim": self.dim,
+            "n_voxels": self.n,
+            "cell_size": self.cell_size,
+            "origin": [float(x) for x in self.origin],
+            "labels": self.label_counts(),
+        }
+
+    def __repr__(self) -> str:
+        return (f"LatentMap({self.name}, N={self.n}, D={self.dim}, {self.features.dtype}, "
+                f"encoder={self.meta.encoder!r})")
+
+
+def _chunks32(features: np.ndarray):
+    """Yield (start, float32 torch chunk) over rows; no copy for float32 input."""
+    n = features.shape[0]
+    for s in range(0, n, CHUNK_ROWS):
+        block = np.ascontiguousarray(features[s:s + CHUNK_ROWS])
+        with warnings.catch_warnings():  # read-only memory maps: we never write through the tensor
+            warnings.simplefilter("ignore", UserWarning)
+            t = torch.from_numpy(block)
+        yield s, (t if t.dtype == torch.float32 else t.float())
