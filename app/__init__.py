@@ -1,0 +1,1 @@
+"""LSM Inspector application layer: CLI, web server, viser viewer, figures and reports."""

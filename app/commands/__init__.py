@@ -1,0 +1,1 @@
+"""Sub-commands of `lsm`; see app/cli.py."""
