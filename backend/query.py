@@ -49,7 +49,8 @@ class PostProcess:
 
     @property
     def active(self) -> bool:
-        return self.where != "none" and (self.closing or self.blur or self.dilation)
+        """Whether the steps change a mask (top-down pooling always does)."""
+        return self.where == "topdown" or (self.where == "3d" and (self.closing or self.blur or self.dilation))
 
 
 @dataclass

@@ -1,0 +1,38 @@
+"""`lsm info MAP [--json]`: what a map holds."""
+
+from __future__ import annotations
+
+import json
+
+from backend.io import load_map
+
+
+def register(sub) -> None:
+    p = sub.add_parser("info", help="describe a map", description="Describe a .lsm.h5 map: scene, method, "
+                       "encoder, feature dimension, voxel count, cell size, origin and label counts.")
+    p.add_argument("map", help="a .lsm.h5 map")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    m = load_map(args.map, mmap=True)
+    info = m.summary()
+    info["path"] = args.map
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{args.map}")
+    print(f"  scene     {info['scene']}{'  (simulated)' if m.meta.simulated else ''}")
+    print(f"  method    {info['method']}")
+    print(f"  encoder   {info['encoder']} ({info['dim']}-d, {m.features.dtype})")
+    print(f"  voxels    {info['n_voxels']:,} at {info['cell_size']:g} m"
+          f"  ({m.bits / 8 / 2**20:.1f} MiB of features)")
+    print(f"  origin    {', '.join(f'{x:.3f}' for x in info['origin'])} m")
+    if info["labels"]:
+        top = sorted(info["labels"].items(), key=lambda kv: -kv[1])
+        print(f"  labels    {len(top)} present: " + ", ".join(f"{k} {v:,}" for k, v in top[:12])
+              + (" ..." if len(top) > 12 else ""))
+    else:
+        print("  labels    none (no ground truth)")
+    return 0
