@@ -12,7 +12,6 @@ from backend.encoders import resolve_encoder
 from backend.errors import LSMError
 from backend.io import load_map
 from backend.io.export import export_points
-from backend.metrics import confusion_metrics
 from backend.query import MODES, PostProcess, default_truth, run_query, truth_mask
 
 MATCH = (255, 127, 14)  # #ff7f0e
@@ -77,6 +76,8 @@ def run(args) -> int:
         gt = default_truth(m, res.text)
     metrics = None
     if gt:
+        from backend.metrics import confusion_metrics
+
         truth, evaluated = truth_mask(m, gt, include_void=args.include_void)
         metrics = {k: _clean(v) for k, v in confusion_metrics(res.mask, truth, evaluated).items()}
     if args.out:
