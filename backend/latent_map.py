@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -16,6 +18,23 @@ from .labels import LabelSet, get_label_set
 
 # Rows per chunk when converting features: 16k x 768 x 4 B = 48 MB of float32 at a time.
 CHUNK_ROWS = 16384
+# Rows per block of a product with the raw features (fits the L2 cache once converted).
+DOT_ROWS = 2048
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="lsm-dot")
+    return _POOL
+
+
+def _as_tensor(block: np.ndarray) -> torch.Tensor:
+    block = np.ascontiguousarray(block)
+    with warnings.catch_warnings():  # read-only memory maps: we never write through the tensor
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.from_numpy(block)
 
 
 @dataclass
@@ -218,8 +237,15 @@ class LatentMap:
         vt = torch.from_numpy(v)
         out = np.empty((self.n,) + v.shape[1:], np.float32)
         ot = torch.from_numpy(out)
-        for s, chunk in _chunks32(self.features):
-            torch.matmul(chunk, vt, out=ot[s:s + len(chunk)])
+        feats = self.features
+
+        def job(s: int) -> None:
+            block = _as_tensor(feats[s:s + DOT_ROWS])
+            torch.matmul(block if block.dtype == torch.float32 else block.float(), vt, out=ot[s:s + len(block)])
+
+        # Threads over small row blocks: each block is converted to float32 while it is in cache and
+        # multiplied at once, so the matrix is read from memory once (torch releases the GIL).
+        list(_pool().map(job, range(0, self.n, DOT_ROWS)))
         return out
 
     def cosine(self, vectors: np.ndarray) -> np.ndarray:
@@ -307,8 +333,5 @@ def _chunks32(features: np.ndarray):
     """Yield (start, float32 torch chunk) over rows; no copy for float32 input."""
     n = features.shape[0]
     for s in range(0, n, CHUNK_ROWS):
-        block = np.ascontiguousarray(features[s:s + CHUNK_ROWS])
-        with warnings.catch_warnings():  # read-only memory maps: we never write through the tensor
-            warnings.simplefilter("ignore", UserWarning)
-            t = torch.from_numpy(block)
+        t = _as_tensor(features[s:s + CHUNK_ROWS])
         yield s, (t if t.dtype == torch.float32 else t.float())
