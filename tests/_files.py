@@ -1,0 +1,112 @@
+"""Tiny VLMaps and OpenScene files for the importer tests (the recipes of formats.md §6)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+GS, VH, D = 10, 4, 512
+# (row, col, h) of the three voxels and their feature scale alpha.
+CELLS = np.array([[2, 3, 1], [5, 5, 0], [7, 1, 3]], dtype=np.int32)
+ALPHAS = np.array([1.0, 0.5, 0.25], dtype=np.float32)
+
+
+def unit_rows(n: int, d: int, seed: int = 0) -> np.ndarray:
+    v = np.random.default_rng(seed).standard_normal((n, d)).astype(np.float32)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def vlmaps_arrays(*, cells: np.ndarray = CELLS, gs: int = GS, vh: int = VH, d: int = D, seed: int = 0) -> dict:
+    """The datasets of an upstream VLMaps file: features are LSeg-like, 14.3 * alpha * unit."""
+    n = len(cells)
+    occ = np.full((gs, gs, vh), -1, dtype=np.int32)
+    occ[tuple(cells.T)] = np.arange(n, dtype=np.int32)
+    alphas = np.resize(ALPHAS, n)
+    return {
+        "grid_feat": (unit_rows(n, d, seed) * 14.3 * alphas[:, None]).astype(np.float32),
+        "grid_pos": cells.astype(np.int32),
+        "weight": alphas.copy(),
+        "occupied_ids": occ,
+        "grid_rgb": (np.arange(n * 3).reshape(n, 3) * 20 + 5).astype(np.uint8),
+        "mapped_iter_list": np.arange(4, dtype=np.int32),
+    }
+
+
+def write_h5(path: Path, arrays: dict) -> Path:
+    """Write datasets at the root; a value of None leaves the dataset out."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as h:
+        for k, v in arrays.items():
+            if v is not None:
+                h.create_dataset(k, data=v)
+    return path
+
+
+def paper_pair(folder: Path, *, semantic=(3, 10, 41), instances=(7, -1, 2)) -> tuple[Path, Path, dict]:
+    """``vlmaps-lseg.h5df`` (base: GT semantic, (gs*gs, 1) instance placeholder) and
+    ``vlmaps-lseg-instances.h5df`` (grid_pos shifted to column minimum 0, per-voxel instances)."""
+    a = vlmaps_arrays()
+    n = len(CELLS)
+    base = dict(a, grid_semantic=np.array(semantic, dtype=np.uint8).reshape(n, 1),
+                grid_region=np.array([1, 255, 2], dtype=np.uint8).reshape(n, 1),
+                grid_instance=np.zeros((GS * GS, 1), dtype=np.uint16))
+    inst = dict(base, grid_pos=(CELLS - CELLS.min(axis=0)).astype(np.int32),
+                grid_instance=np.array(instances, dtype=np.int32).reshape(n, 1))
+    f = write_h5(folder / "vlmap" / "vlmaps-lseg.h5df", base)
+    g = write_h5(folder / "vlmap" / "vlmaps-lseg-instances.h5df", inst)
+    return f, g, a
+
+
+def truncate(path: Path, keep: float = 0.5) -> Path:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+    return path
+
+
+# ---------------------------------------------------------------------------------------- OpenScene
+CS = 0.02
+SHIFT = np.array([1.0, -2.0, 0.5])
+# Five points: 0 and 1 share voxel A, 2 is alone in B, 3 and 4 share C (cell offsets from the shift).
+POINT_CELLS = np.array([[0, 0, 0], [0, 0, 0], [2, 0, 0], [0, 1, 3], [0, 1, 3]])
+POINT_FRAC = np.array([[0.25, 0.25, 0.25], [0.75, 0.6, 0.1], [0.25, 0.25, 0.25], [0.3, 0.6, 0.2], [0.9, 0.9, 0.9]])
+# mpcat40 id - 1 (wall = 0); 255 = void.
+RAW_LABELS = np.array([0, 0, 5, 255, 3], dtype=np.int64)
+COLORS = np.array([[-1, -1, -1], [1, 1, 1], [0, 0.5, -0.5], [1, -1, 0], [-1, 1, 0]], dtype=np.float64)
+MASK_FULL = np.array([True, True, False, True, False])
+
+
+def region_points(shift: np.ndarray = SHIFT) -> np.ndarray:
+    """(5, 3) float64 coordinates: the cell ``floor(shift / CS) + POINT_CELLS`` plus a fraction inside it."""
+    base = np.floor(shift / CS)
+    return (base + POINT_CELLS + POINT_FRAC) * CS
+
+
+def write_pth(path: Path, coords=None, colors=COLORS, labels=RAW_LABELS) -> Path:
+    coords = region_points() if coords is None else coords
+    items = (coords, colors) if labels is None else (coords, colors, labels)
+    torch.save(items, path)
+    return path
+
+
+def write_fused(path: Path, feat: np.ndarray, mask_full: np.ndarray = MASK_FULL, **extra) -> Path:
+    torch.save({"feat": torch.from_numpy(np.asarray(feat)), "mask_full": torch.from_numpy(np.asarray(mask_full)),
+                **extra}, path)
+    return path
+
+
+class Evil:
+    """Unpickling this would run a shell command."""
+
+    def __reduce__(self):
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+class Custom:
+    """A plain class that is not allow-listed."""
+
+    def __init__(self):
+        self.coords = np.zeros((5, 3))
