@@ -201,7 +201,9 @@ class TableEncoder:
                            path=path, field="vectors")
         if not np.all(np.isfinite(vectors)) or np.any(np.linalg.norm(vectors, axis=1) == 0):
             raise LSMError("'vectors' contains NaN, Inf or zero rows", path=path, field="vectors")
-        self._table = {str(t): i for i, t in enumerate(texts.astype(str))}
+        # label spellings are embedded in readable form: a table may store either spelling
+        self._table = {readable(str(t)): i for i, t in enumerate(texts.astype(str))}
+        self._table.update({str(t): i for i, t in enumerate(texts.astype(str))})
         self._vectors = _unit(vectors)
         self.id = f"table:{path.name}"
         self.dim = int(vectors.shape[1])

@@ -16,8 +16,9 @@ import torch
 from .errors import LSMError
 from .labels import LabelSet, get_label_set
 
-# Rows per chunk when converting features: 16k x 768 x 4 B = 48 MB of float32 at a time.
-CHUNK_ROWS = 16384
+# Rows per chunk when converting features: 4096 x 768 x 4 B = 12 MB of float32 at a time, so reading a
+# map needs little beyond the feature matrix itself.
+CHUNK_ROWS = 4096
 # Rows per block of a product with the raw features (fits the L2 cache once converted).
 DOT_ROWS = 2048
 _POOL: ThreadPoolExecutor | None = None
