@@ -69,20 +69,20 @@ def truncate(path: Path, keep: float = 0.5) -> Path:
 
 # ---------------------------------------------------------------------------------------- OpenScene
 CS = 0.02
-SHIFT = np.array([1.0, -2.0, 0.5])
 # Five points: 0 and 1 share voxel A, 2 is alone in B, 3 and 4 share C (cell offsets from the shift).
 POINT_CELLS = np.array([[0, 0, 0], [0, 0, 0], [2, 0, 0], [0, 1, 3], [0, 1, 3]])
 POINT_FRAC = np.array([[0.25, 0.25, 0.25], [0.75, 0.6, 0.1], [0.25, 0.25, 0.25], [0.3, 0.6, 0.2], [0.9, 0.9, 0.9]])
 # mpcat40 id - 1 (wall = 0); 255 = void.
 RAW_LABELS = np.array([0, 0, 5, 255, 3], dtype=np.int64)
-COLORS = np.array([[-1, -1, -1], [1, 1, 1], [0, 0.5, -0.5], [1, -1, 0], [-1, 1, 0]], dtype=np.float64)
+RGB = np.array([[10, 20, 30], [30, 40, 50], [255, 0, 100], [0, 100, 200], [100, 200, 0]], dtype=np.float64)
+COLORS = RGB / 127.5 - 1.0  # OpenScene stores colours in [-1, 1]
 MASK_FULL = np.array([True, True, False, True, False])
+BASE_CELL = np.array([50, -100, 25])  # SHIFT / CS
 
 
-def region_points(shift: np.ndarray = SHIFT) -> np.ndarray:
-    """(5, 3) float64 coordinates: the cell ``floor(shift / CS) + POINT_CELLS`` plus a fraction inside it."""
-    base = np.floor(shift / CS)
-    return (base + POINT_CELLS + POINT_FRAC) * CS
+def region_points(offset_cells=(0, 0, 0)) -> np.ndarray:
+    """(5, 3) float64 coordinates: cell ``BASE_CELL + offset + POINT_CELLS`` plus a fraction inside it."""
+    return (BASE_CELL + np.asarray(offset_cells) + POINT_CELLS + POINT_FRAC) * CS
 
 
 def write_pth(path: Path, coords=None, colors=COLORS, labels=RAW_LABELS) -> Path:
