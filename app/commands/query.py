@@ -76,7 +76,7 @@ def run(args) -> int:
         gt = default_truth(m, res.text)
     metrics = None
     if gt:
-        from backend.metrics import confusion_metrics
+        from backend.metrics.queryability import confusion_metrics
 
         truth, evaluated = truth_mask(m, gt, include_void=args.include_void)
         metrics = {k: _clean(v) for k, v in confusion_metrics(res.mask, truth, evaluated).items()}
