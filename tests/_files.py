@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import os
 from pathlib import Path
 
@@ -110,3 +111,7 @@ class Custom:
 
     def __init__(self):
         self.coords = np.zeros((5, 3))
+
+
+class MyDict(collections.OrderedDict):
+    """An OrderedDict subclass: torch allows OrderedDict itself, never subclasses it was not told about."""

@@ -3,11 +3,12 @@
 
 from __future__ import annotations
 
-import collections
+import io
 import os
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +153,8 @@ def test_progress_and_cancel(region):
 # ---------------------------------------------------------------------------------------- safe torch load
 def test_safe_torch_load_numpy_and_tensors(tmp_path):
     p = tmp_path / "ok.pt"
-    torch.save({"a": np.arange(3, dtype=np.int16), "b": torch.ones(2), "c": np.float64(2.5), "d": [np.zeros(1, bool)]}, p)
+    torch.save({"a": np.arange(3, dtype=np.int16), "b": torch.ones(2), "c": np.float64(2.5),
+                "d": [np.zeros(1, bool)]}, p)
     out = safe_torch_load(p)
     assert out["a"].dtype == np.int16 and out["c"] == 2.5 and torch.equal(out["b"], torch.ones(2))
 
@@ -160,17 +162,34 @@ def test_safe_torch_load_numpy_and_tensors(tmp_path):
 @pytest.mark.parametrize("payload,name", [
     (F.Evil(), "posix.system" if os.name == "posix" else "nt.system"),
     (F.Custom(), "Custom"),
-    (type("MyDict", (collections.OrderedDict,), {"__module__": "evilmod"})(), "evilmod.MyDict"),
+    (F.MyDict(a=torch.zeros(2)), "_files.MyDict"),
     (np.array([1, "x"], dtype=object), "numpy.dtypes.ObjectDType"),
 ])
 def test_non_allow_listed_globals_are_refused(tmp_path, payload, name):
     p = tmp_path / "bad.pth"
-    if isinstance(payload, collections.OrderedDict):
-        sys.modules["evilmod"] = type(sys)("evilmod")  # so torch.save can pickle it by reference
-        setattr(sys.modules["evilmod"], "MyDict", type(payload))
     torch.save((F.region_points(), F.COLORS, payload), p)
-    with pytest.raises(LSMError, match=rf"bad.pth: pickle: refused to load: the file needs the pickle global '[\w.]*{name}'"):
+    refused = rf"bad.pth: pickle: refused to load: the file needs the pickle global '[\w.]*{name}'"
+    with pytest.raises(LSMError, match=refused):
         import_openscene([p], features=[p])
+
+
+def test_numpy_1x_pickles_load(tmp_path):
+    """Files written under numpy 1.x name numpy.core.multiarray._reconstruct; both spellings are allowed."""
+    p = tmp_path / "np2.pth"
+    torch.save((np.arange(3.0), np.float32(2)), p)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(p) as zin, zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename.endswith("data.pkl"):
+                assert b"numpy._core.multiarray" in data
+                data = data.replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+            zout.writestr(item.filename, data)
+    old = tmp_path / "np1.pth"
+    old.write_bytes(buf.getvalue())
+    arr, scalar = safe_torch_load(old)
+    np.testing.assert_array_equal(arr, [0.0, 1.0, 2.0])
+    assert scalar == np.float32(2.0) and scalar.dtype == np.float32
 
 
 def test_fused_file_with_code_is_refused(tmp_path, region):

@@ -184,7 +184,8 @@ BAD = [
     ("grid_rgb", np.ones((3, 4), np.uint8), r"dataset 'grid_rgb': expected uint8 \(N=3, 3\)"),
     ("occupied_ids", None, r"dataset 'occupied_ids': missing"),
     ("occupied_ids", np.full((10, 10, 4), -1, np.int32), r"dataset 'occupied_ids': 3 of the N = 3 rows have no cell"),
-    ("grid_semantic", np.array([[1], [50], [2]], np.uint8), r"dataset 'grid_semantic': values must be mpcat40 ids 0..41, found \[50\]"),
+    ("grid_semantic", np.array([[1], [50], [2]], np.uint8),
+     r"dataset 'grid_semantic': values must be mpcat40 ids 0..41, found \[50\]"),
     ("grid_semantic", np.ones((2, 1), np.uint8), r"dataset 'grid_semantic': expected uint8 \(N=3, 1\)"),
 ]
 
@@ -206,11 +207,11 @@ def test_occupied_ids_out_of_range_and_duplicated(tmp_path):
         import_vlmaps(upstream(tmp_path, occupied_ids=occ)[0])
 
 
-@pytest.mark.parametrize("value,message", [(np.nan, "row 1 contains NaN or Inf"), (np.inf, "row 1 contains NaN or Inf")])
-def test_non_finite_features(tmp_path, value, message):
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_features(tmp_path, value):
     feat = F.vlmaps_arrays()["grid_feat"].copy()
     feat[1, 7] = value
-    with pytest.raises(LSMError, match=rf"vlmaps.h5df: dataset 'grid_feat': {message}"):
+    with pytest.raises(LSMError, match=r"vlmaps.h5df: dataset 'grid_feat': row 1 contains NaN or Inf"):
         import_vlmaps(upstream(tmp_path, grid_feat=feat)[0])
 
 

@@ -121,7 +121,8 @@ def _load_points(path: Path, convention: str) -> _Region:
             raise LSMError(f"expected a numpy array or tensor, got {type(v).__name__}", path=path, field=name)
     coords, colors = arrays[0], arrays[1]
     if coords.ndim != 2 or coords.shape[1] != 3 or not np.issubdtype(coords.dtype, np.floating):
-        raise LSMError(f"expected float64 (N, 3) metres, got {coords.dtype} {coords.shape}", path=path, field="coords")
+        raise LSMError(f"expected float64 (N, 3) metres, got {coords.dtype} {coords.shape}",
+                       path=path, field="coords")
     n = coords.shape[0]
     if n == 0:
         raise LSMError("the point cloud is empty (N = 0)", path=path, field="coords")
@@ -143,7 +144,9 @@ def _load_points(path: Path, convention: str) -> _Region:
         if raw.shape != (n,):
             raise LSMError(f"expected int64 (N={n},), got {raw.dtype} {raw.shape}", path=path, field="labels")
         if not np.issubdtype(raw.dtype, np.integer):
-            if not (np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) and np.all(raw == np.rint(raw))):
+            integral = np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw)) \
+                and np.all(raw == np.rint(raw))
+            if not integral:
                 raise LSMError(f"expected integer labels, got {raw.dtype}", path=path, field="labels")
         labels = convert_labels(raw, convention, path=path)
     return _Region(path, coords.astype(np.float64, copy=False), rgb, labels)
