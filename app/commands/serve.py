@@ -1,0 +1,71 @@
+"""`lsm serve [MAPS_OR_DIRS...]`: the interactive dashboard (FastAPI + viser + plotly) on one origin."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from backend.errors import LSMError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="open the interactive dashboard",
+                       description="Serve the dashboard: map picker, queries in four modes, a 3D view (viser), "
+                                   "queryability and distinctness panels (plotly), exports. With no maps, serves "
+                                   "the simulated sample set in sample_maps/ (generating it when missing).")
+    p.add_argument("maps", nargs="*", help=".lsm.h5 maps or folders of them (default: sample_maps/)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, this machine only)")
+    p.add_argument("--port", type=int, default=8000, help="port of the page (default 8000)")
+    p.add_argument("--encoder", default=None, help="text encoder id (default: the one each map records)")
+    p.add_argument("--force-encoder", action="store_true",
+                   help="accept an encoder whose id differs from the map's (same dimension required)")
+    p.add_argument("--eval", dest="eval_dir", default=None,
+                   help="folder of an `lsm eval` run for the distinctness panels (default: computed on first need "
+                        "and cached beside the maps)")
+    p.add_argument("--export-dir", default=None, help="folder for exports saved by the server (default ./exports)")
+    p.set_defaults(func=run)
+
+
+def sample_dir() -> Path:
+    here = Path.cwd() / "sample_maps"
+    if here.is_dir():
+        return here
+    repo = Path(__file__).resolve().parents[2] / "sample_maps"
+    return repo if repo.is_dir() else here
+
+
+def ensure_samples(folder: Path) -> Path:
+    if any(folder.glob("*.lsm.h5")):
+        return folder
+    try:
+        from backend.samples import generate_samples
+    except ImportError:
+        raise LSMError("no maps given and the sample generator (backend.samples) is not installed; "
+                       "pass .lsm.h5 maps or folders", path=folder) from None
+    from app.progress import progress_bar
+
+    print(f"lsm serve: no sample maps in {folder}; generating the simulated sample set (once) ...", file=sys.stderr)
+    with progress_bar("sample maps") as progress:
+        generate_samples(folder, progress=progress)
+    return folder
+
+
+def run(args) -> int:
+    from app.server.runner import Dashboard
+
+    t0 = time.time()
+    maps = args.maps or [ensure_samples(sample_dir())]
+    dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
+                     eval_dir=args.eval_dir, export_dir=args.export_dir)
+    n = len(dash.state.infos)
+    sim = sum(i.simulated for i in dash.state.infos.values())
+    print(f"LSM Inspector: {n} map{'s' if n != 1 else ''}{f' ({sim} simulated)' if sim else ''}; "
+          f"viewer on 127.0.0.1:{dash.viewer.port} (proxied under /viewer/)", flush=True)
+    print(f"  open {dash.url}   (API: {dash.url}docs; Ctrl-C stops)   [{time.time() - t0:.1f} s]", flush=True)
+    try:
+        dash.serve()
+    except KeyboardInterrupt:
+        pass
+    print("lsm serve: stopped", file=sys.stderr)
+    return 0

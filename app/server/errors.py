@@ -1,0 +1,48 @@
+"""Every failure becomes a JSON body ``{"error": message, "field": name}`` with a 4xx status."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from backend.errors import LSMError
+
+log = logging.getLogger("lsm.server")
+
+
+def _body(message: str, field: str | None = None, status: int = 400) -> JSONResponse:
+    return JSONResponse({"error": message, "field": field}, status_code=status)
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(LSMError)
+    async def lsm_error(request: Request, exc: LSMError):
+        status = exc.status if 400 <= int(exc.status) < 600 else 400
+        return _body(str(exc), exc.field, status)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        parts, field = [], None
+        for e in errs[:5]:
+            loc = [str(x) for x in e.get("loc", ()) if x not in ("body", "query", "path")]
+            name = ".".join(loc) or "request"
+            field = field or name
+            parts.append(f"{name}: {e.get('msg', 'invalid')}")
+        return _body("; ".join(parts) or "invalid request", field, 422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        msg = exc.detail if isinstance(exc.detail, str) else "error"
+        if exc.status_code == 404 and msg == "Not Found":
+            msg = f"not found: {request.url.path}"
+        return _body(msg, None, exc.status_code)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception):
+        log.exception("unexpected error on %s", request.url.path)
+        return _body(f"internal error ({exc.__class__.__name__}: {exc})", None, 500)

@@ -1,0 +1,102 @@
+"""Run the dashboard (uvicorn + viser) in-process: used by `lsm serve`, the tests and the benchmark."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+from backend.errors import LSMError
+
+WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class Dashboard:
+    """The whole dashboard: AppState + viser Viewer + uvicorn serving the FastAPI app.
+
+    ``Dashboard(maps).start()`` runs uvicorn in a background thread (tests, benchmark);
+    ``Dashboard(maps).serve()`` runs it in the calling thread until Ctrl-C (`lsm serve`).
+    """
+
+    def __init__(self, maps: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8000,
+                 encoder: str | None = None, force_encoder: bool = False, eval_dir: str | Path | None = None,
+                 export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0) -> None:
+        import uvicorn
+
+        from app.server import create_app
+        from app.state import AppState
+        from app.viewer import Viewer
+
+        if port and not port_free(host, port):
+            raise LSMError(f"port {port} on {host} is already in use; pass --port with a free port", field="--port")
+        self.host, self.port = host, (port or free_port(host))
+        self.viewer = Viewer(host="127.0.0.1", port=viewer_port)
+        try:
+            self.state = AppState(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
+                                  export_dir=export_dir, viewer=self.viewer)
+        except BaseException:
+            self.viewer.stop()
+            raise
+        self.app = create_app(self.state)
+        config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
+                                ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on")
+        self.server = uvicorn.Server(config)
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def start(self, *, timeout: float = 30.0) -> "Dashboard":
+        self.state.start_background()
+        self._thread = threading.Thread(target=self.server.run, name="lsm-uvicorn", daemon=True)
+        self._thread.start()
+        t0 = time.time()
+        while not self.server.started:
+            if not self._thread.is_alive():
+                raise LSMError(f"the web server did not start on {self.host}:{self.port}")
+            if time.time() - t0 > timeout:
+                raise LSMError("the web server did not start in time")
+            time.sleep(0.02)
+        return self
+
+    def serve(self) -> None:
+        """Run until Ctrl-C, then stop uvicorn and viser and free both ports."""
+        self.state.start_background()
+        try:
+            self.server.run()
+        finally:
+            self.close()
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+        self.close()
+
+    def close(self) -> None:
+        self.state.close()
+
+    def __enter__(self) -> "Dashboard":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
