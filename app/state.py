@@ -695,9 +695,10 @@ class AppState:
             q = self.query
         s = self.cosine(slot)
         m = self.get_map(slot.map_id)
-        valid = m.norms > 0
+        # Otsu over the evaluated voxels with a ground truth (as backend.metrics.threshold_free), else all
+        pool = slot.evaluated if slot.evaluated is not None else (m.norms > 0)
         out: dict[str, Any] = {"map_id": slot.map_id, "text": slot.result.text, "mode": q.mode,
-                               "score_name": "cosine similarity", "otsu": stats.otsu(s[valid])}
+                               "score_name": "cosine similarity", "otsu": stats.otsu(s[pool])}
         lo, hi = float(np.min(s)), float(np.max(s))
         out["hist"] = stats.histograms(s, slot.truth, slot.evaluated, bins=60, lo=lo, hi=hi)
         if slot.truth is not None:
@@ -920,10 +921,11 @@ class AppState:
             else:
                 mask = run_query(m, name, enc, **kw).mask
             c = stats.confusion(mask, truth, evaluated)
-            pr = stats.pr_curve(cos[:, k], truth, evaluated, max_points=2)
+            tf = stats.threshold_free(cos[:, k], truth, evaluated)
             rows.append({"label": name, "label_id": lab, "color": ls.colors[lab], "n_true": int(truth.sum()),
-                         "n_pred": int(mask.sum()), **c, "ap": pr["ap"], "best_f1": pr["best_f1"],
-                         "best_threshold": pr["best_threshold"]})
+                         "n_pred": int(mask.sum()), **c, "ap": tf["ap"], "best_f1": tf["best_f1"],
+                         "best_threshold": tf["best_threshold"], "otsu_threshold": tf["otsu_threshold"],
+                         "otsu_f1": tf["otsu_f1"]})
             progress((k + 1) / len(present), f"{name} ({k + 1}/{len(present)})")
         return rows
 

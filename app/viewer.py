@@ -155,6 +155,33 @@ class CameraPose:
                 "fov": self.fov, "aspect": self.aspect, "width": self.width, "height": self.height}
 
 
+def camera_looking_at(position: Sequence[float], look_at: Sequence[float], up: Sequence[float] = (0, 0, 1), *,
+                      fov: float = np.deg2rad(75.0), aspect: float = 1.0, width: int = 0, height: int = 0) -> CameraPose:
+    """A :class:`CameraPose` from position, look-at point and up vector (OpenCV axes, as viser's)."""
+    p = np.asarray(position, np.float64)
+    z = np.asarray(look_at, np.float64) - p
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    if np.linalg.norm(x) < 1e-9:  # looking along the up vector: pick any right direction
+        x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)  # world_from_camera
+    w = np.sqrt(max(1e-12, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    q = (w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w))
+    if w < 1e-3:  # numerically safer branch for 180-degree rotations
+        k = int(np.argmax(np.diag(R)))
+        i, j = (k + 1) % 3, (k + 2) % 3
+        s = np.sqrt(max(1e-12, 1 + R[k, k] - R[i, i] - R[j, j])) * 2
+        v = [0.0, 0.0, 0.0]
+        v[k] = s / 4
+        v[i] = (R[i, k] + R[k, i]) / s
+        v[j] = (R[j, k] + R[k, j]) / s
+        q = ((R[j, i] - R[i, j]) / s, *v)
+    return CameraPose(tuple(p), tuple(float(v) for v in look_at), tuple(float(v) for v in up),
+                      tuple(float(v) for v in q), float(fov), float(aspect), int(width), int(height), 0.0)
+
+
 def _rotation(wxyz: Sequence[float]) -> np.ndarray:
     w, x, y, z = (float(v) for v in wxyz)
     n = np.sqrt(w * w + x * x + y * y + z * z) or 1.0

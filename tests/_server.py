@@ -69,7 +69,7 @@ def room_arrays(cell: float = 0.1):
     return idx, labels, inst
 
 
-def make_room_map(path: str | Path, *, method: str = "room-sim-a", noise: float = 0.8, seed: int = 0,
+def make_room_map(path: str | Path, *, method: str = "room-sim-a", noise: float = 3.0, seed: int = 0,
                   cell: float = 0.1, scene: str = "room01") -> Path:
     """Write a small labelled room map (real minilm label embeddings + noise) to ``path``."""
     from backend.encoders import embed_texts, get_encoder
@@ -96,8 +96,8 @@ def make_room_map(path: str | Path, *, method: str = "room-sim-a", noise: float 
 def make_room_set(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    return [make_room_map(folder / "room01_sim-a.lsm.h5", method="room-sim-a", noise=0.8, seed=0),
-            make_room_map(folder / "room01_sim-b.lsm.h5", method="room-sim-b", noise=1.6, seed=1)]
+    return [make_room_map(folder / "room01_sim-a.lsm.h5", method="room-sim-a", noise=3.0, seed=0),
+            make_room_map(folder / "room01_sim-b.lsm.h5", method="room-sim-b", noise=4.0, seed=1)]
 
 
 @contextlib.contextmanager

@@ -29,9 +29,9 @@ def install(app: FastAPI) -> None:
         errs = exc.errors()
         parts, field = [], None
         for e in errs[:5]:
-            loc = [str(x) for x in e.get("loc", ()) if x not in ("body", "query", "path")]
-            name = ".".join(loc) or "request"
-            field = field or name
+            loc = [x for x in e.get("loc", ()) if x not in ("body", "query", "path")]
+            name = ".".join(str(x) for x in loc) or "request"
+            field = field or (".".join(str(x) for x in loc if not isinstance(x, int)) or "request")
             parts.append(f"{name}: {e.get('msg', 'invalid')}")
         return _body("; ".join(parts) or "invalid request", field, 422)
 

@@ -237,8 +237,10 @@ class ClassRow(BaseModel):
     f1: Optional[float]
     iou: Optional[float]
     ap: Optional[float] = Field(description="average precision of the cosine score")
-    best_f1: Optional[float]
+    best_f1: Optional[float] = Field(description="F1 at the F1-optimal cosine threshold (oracle)")
     best_threshold: Optional[float]
+    otsu_threshold: Optional[float] = None
+    otsu_f1: Optional[float] = Field(None, description="F1 at Otsu's threshold of the cosine score")
 
 
 class JobStatus(BaseModel):
@@ -313,10 +315,21 @@ class PickResponse(BaseModel):
     voxel: Optional[VoxelInfo] = None
 
 
+class CameraSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov: float = Field(1.309, gt=0.01, lt=3.1, description="vertical field of view, radians")
+    aspect: float = Field(1.0, gt=0.01, lt=100, description="image width / height")
+
+
 class SelectionRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     screen_min: tuple[float, float] = Field(description="rectangle corner in [0,1] image coordinates")
     screen_max: tuple[float, float]
+    camera: Optional[CameraSpec] = Field(None, description="the camera the rectangle was drawn in "
+                                                           "(default: the browser's current camera)")
 
 
 class SelectionLabel(BaseModel):

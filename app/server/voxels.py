@@ -41,7 +41,15 @@ def select(req: M.SelectionRequest, state=Depends(get_state)):
     for v in (*req.screen_min, *req.screen_max):
         if not 0.0 <= v <= 1.0:
             raise LSMError("screen coordinates must be in [0, 1]", field="screen_min")
-    return state.select_rect(req.screen_min, req.screen_max)
+    cam = None
+    if req.camera is not None:
+        from app.viewer import camera_looking_at
+
+        c = req.camera
+        if sum((a - b) ** 2 for a, b in zip(c.position, c.look_at)) == 0:
+            raise LSMError("camera look_at must differ from position", field="camera.look_at")
+        cam = camera_looking_at(c.position, c.look_at, c.up, fov=c.fov, aspect=c.aspect)
+    return state.select_rect(req.screen_min, req.screen_max, cam)
 
 
 @router.get("/selection", response_model=M.SelectionResponse | None, summary="The last box selection")
