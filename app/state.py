@@ -780,7 +780,7 @@ class AppState:
         best = None
         for cloud in self.viewer.clouds:
             m = cloud.latent_map
-            row = vw.ray_pick(cloud.positions, origin, direction, radius=0.6 * m.cell_size)
+            row = vw.ray_pick(cloud.positions, origin, direction, cell_size=m.cell_size)
             if row is None:
                 continue
             t = float(np.dot(cloud.positions[row] - np.asarray(origin), np.asarray(direction)))

@@ -115,25 +115,39 @@ def colour_confusion(mask: np.ndarray, truth: np.ndarray, evaluated: np.ndarray)
 # Geometry of pointer events
 
 def ray_pick(positions: np.ndarray, origin: Sequence[float], direction: Sequence[float], *,
-             radius: float) -> int | None:
-    """Row of the voxel whose centre lies within ``radius`` of the ray and nearest to its origin.
+             cell_size: float) -> int | None:
+    """Row of the first voxel cube (edge ``cell_size``, centred on ``positions``) the ray enters.
 
-    ``positions`` are world positions (N, 3). Returns None when the ray misses every voxel.
+    Candidates are the voxels whose centre lies within the cube's circumradius of the ray; the
+    exact ray / axis-aligned box (slab) test then picks the nearest entry. None when nothing is hit.
     """
     o = np.asarray(origin, np.float64)
     d = np.asarray(direction, np.float64)
     nd = np.linalg.norm(d)
-    if not np.isfinite(nd) or nd == 0:
+    if not np.isfinite(nd) or nd == 0 or not np.all(np.isfinite(o)):
         return None
     d = d / nd
     rel = positions - o
     t = rel @ d
     perp2 = np.einsum("ij,ij->i", rel, rel) - t * t
-    hit = (t > 0) & (perp2 <= radius * radius)
+    r = 0.5 * np.sqrt(3.0) * cell_size
+    cand = np.flatnonzero((t > -r) & (perp2 <= r * r))
+    if cand.size == 0:
+        return None
+    h = cell_size / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (positions[cand] - h - o) * inv
+        t2 = (positions[cand] + h - o) * inv
+    t1 = np.where(np.isnan(t1), -np.inf, t1)
+    t2 = np.where(np.isnan(t2), np.inf, t2)
+    t_in = np.minimum(t1, t2).max(axis=1)
+    t_out = np.maximum(t1, t2).min(axis=1)
+    hit = (t_in <= t_out) & (t_out > 0)
     if not hit.any():
         return None
-    rows = np.flatnonzero(hit)
-    return int(rows[np.argmin(t[rows])])
+    k = np.flatnonzero(hit)
+    return int(cand[k[np.argmin(np.maximum(t_in[k], 0.0))]])
 
 
 @dataclass(frozen=True)

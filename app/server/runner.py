@@ -59,6 +59,8 @@ class Dashboard:
         config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
                                 ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on")
         self.server = uvicorn.Server(config)
+        # long-lived responses (the page's event stream) end as soon as uvicorn starts shutting down
+        self.app.state.closing = lambda: bool(self.server.should_exit)
         self._thread: threading.Thread | None = None
 
     @property

@@ -85,6 +85,7 @@ def set_camera(req: M.CameraRequest, state=Depends(get_state)):
 async def events(request: Request, state=Depends(get_state)):
     bus = state.events
     q = bus.subscribe()
+    closing = getattr(request.app.state, "closing", lambda: False)
 
     async def stream():
         try:
@@ -92,13 +93,17 @@ async def events(request: Request, state=Depends(get_state)):
             for ev in list(bus.last.values()):
                 if ev["type"] in ("status", "job"):
                     yield f"event: {ev['type']}\ndata: {json.dumps(ev)}\n\n"
+            idle = 0.0
             while True:
-                if await request.is_disconnected():
+                if closing() or await request.is_disconnected():
                     break
                 try:
-                    ev = await asyncio.wait_for(q.get(), timeout=10.0)
+                    ev = await asyncio.wait_for(q.get(), timeout=0.5)
                 except asyncio.TimeoutError:
-                    yield ": keep-alive\n\n"
+                    idle += 0.5
+                    if idle >= 10.0:
+                        idle = 0.0
+                        yield ": keep-alive\n\n"
                     continue
                 yield f"event: {ev['type']}\ndata: {json.dumps(ev)}\n\n"
         finally:
