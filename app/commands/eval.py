@@ -1,0 +1,132 @@
+"""`lsm eval MAPS_OR_DIRS... --out DIR`: the full evaluation of methods.md §3-6 with its report."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import argparse
+
+from app.progress import progress_bar
+from backend.errors import LSMError
+
+MODES = ("threshold", "vlmaps", "segmentation", "relevancy")
+
+
+def _modes(text: str) -> tuple[str, ...]:
+    modes = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {', '.join(MODES)}, got {text!r}")
+    return modes
+
+
+def _resolutions(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated cell sizes in metres, e.g. 0.05,0.1,0.2, "
+                                         f"got {text!r}") from None
+    if not vals or any(not (v > 0) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected positive cell sizes in metres, got {text!r}")
+    return vals
+
+
+def _subsample(text: str):
+    if text.strip().lower() in ("none", "all", "1", "1.0"):
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a ratio in (0, 1] or 'none', got {text!r}") from None
+    if not (0 < v <= 1):
+        raise argparse.ArgumentTypeError(f"expected a ratio in (0, 1] or 'none', got {text!r}")
+    return v
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "eval", help="evaluate maps: queryability, distinctness, resolution; tables and an HTML report",
+        description="Evaluate maps with ground truth as in Pekkanen et al. (IROS 2025): queryability of every "
+                    "query in each mode (Table I), intra- and inter-map distinctness (dispersion ratios, Gaussian "
+                    "W2, Kruskal-Wallis per label) and the resolution sweep. Writes queryability.csv, "
+                    "queryability_summary.csv, intra.csv, inter_pairs.csv.gz, inter_summary.csv, resolution.csv, "
+                    "summary.json, report.html and figures/*.png|svg into --out. See docs/methods.md.")
+    p.add_argument("maps", nargs="+", metavar="MAPS_OR_DIRS", help=".lsm.h5 maps or folders of them")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--modes", type=_modes, default=None,
+                   help="comma-separated query modes (default: segmentation,vlmaps,threshold)")
+    p.add_argument("--queries", default=None,
+                   help="'mpcat40' (default: the 40 labels) or a file with one query per line, "
+                        "'text' or 'text: label, label'")
+    p.add_argument("--templates", choices=["none", "openscene", "vlmaps"], default=None,
+                   help="prompt template set (default: none; the reference preset uses vlmaps for vlmaps mode)")
+    p.add_argument("--subsample", type=_subsample, default=False,
+                   help="per-label subsample ratio for distinctness, or 'none' (default 0.1; reference: none)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the subsampling (default 0)")
+    p.add_argument("--resolutions", type=_resolutions, default=None,
+                   help="cell sizes of the resolution sweep in metres (default 0.05,0.1,0.2)")
+    p.add_argument("--preset", choices=["paper", "reference"], default="paper",
+                   help="paper (default) or reference: the authors' released code (methods.md §8)")
+    p.add_argument("--encoder", default=None, help="text encoder id (default: each map's recorded encoder)")
+    p.add_argument("--force-encoder", action="store_true",
+                   help="accept an encoder whose id differs from the maps' (same dimension required)")
+    p.add_argument("--jobs", type=int, default=1, help="threads over maps and W2 pairs (default 1)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG/SVG figures (report.html is still written)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from backend.evaluation import evaluate, load_queries, staged_output, summary_dict, write_results
+    from backend.io import find_maps, read_map
+    from backend.labels import mpcat40
+
+    from app.report import write_report
+
+    t0 = time.perf_counter()
+    if args.jobs < 1:
+        raise LSMError(f"--jobs must be >= 1, got {args.jobs}", field="--jobs")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise LSMError("expected a directory for the results", path=out, field="--out")
+    paths = find_maps(args.maps)
+    maps = [read_map(p, mmap=True) for p in paths]
+    queries = None
+    if args.queries is not None and args.queries != "mpcat40":
+        queries = load_queries(args.queries, maps[0].label_set if maps else mpcat40())
+    with progress_bar("eval", enabled=False if args.quiet else None) as progress:
+        sub = lambda f, msg: progress(0.9 * f, msg)
+        res = evaluate(maps, preset=args.preset, modes=args.modes, queries=queries, templates=args.templates,
+                       subsample="default" if args.subsample is False else args.subsample, seed=args.seed, resolutions=args.resolutions, encoder=args.encoder,
+                       force_encoder=args.force_encoder, jobs=args.jobs, progress=sub)
+        with staged_output(out) as tmp:  # every file in a temporary folder, moved in at the end
+            write_results(res, tmp)
+            progress(0.92, "report")
+            write_report(summary_dict(res), tmp, simulated=res.simulated, images=not args.no_figures,
+                         progress=lambda f, msg: progress(0.92 + 0.08 * f, msg))
+        progress(1.0, "done")
+    if not args.quiet:
+        _print_summary(res, out, time.perf_counter() - t0)
+    return 0
+
+
+def _print_summary(res, out: Path, seconds: float) -> None:
+    def f(v):
+        return "n/a" if v is None or v != v else f"{v:.3f}"
+
+    note = "  (SIMULATED maps)" if res.simulated else ""
+    print(f"{len(res.maps)} maps evaluated in {seconds:.0f} s{note}; results in {out}/")
+    print(f"{'method':18s} {'encoder':14s} {'mode':13s} {'F1':>6s} {'P':>6s} {'R':>6s} {'IoU':>6s} {'rows':>5s}")
+    for r in res.queryability_summary:
+        print(f"{r['method']:18s} {r['encoder']:14s} {r['mode']:13s} {f(r['f1']):>6s} {f(r['precision']):>6s} "
+              f"{f(r['recall']):>6s} {f(r['iou']):>6s} {r['n_rows']:>5d}")
+    for r in res.inter_summary:
+        if r["kind"] == "method":
+            print(f"{r['method']:18s} W2 median matching {f(r['median_matching'])}, non-matching "
+                  f"{f(r['median_non_matching'])}, ratio {f(r['ratio'])}; intra ratios > 1: "
+                  f"{r['n_above_one']} of {r['n_labels']}")
+    for s in res.skipped[:5]:
+        print(f"note: {s}")
+    if len(res.skipped) > 5:
+        print(f"note: ... {len(res.skipped) - 5} more in summary.json ('skipped')")

@@ -1,0 +1,195 @@
+"""The HTML report of an evaluation run: one self-contained offline page plus PNG/SVG figures.
+
+``report.html`` inlines plotly.js from the installed plotly package (no CDN, no network) and
+every figure of :mod:`app.figures`; ``figures/<name>.png`` and ``.svg`` are rendered by kaleido
+with the system Chromium (``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be
+fetched from a CDN). When any map is simulated, the page says so at the top, in every section
+and on every figure.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import html
+import json
+import os
+import shutil
+import threading
+from pathlib import Path
+from typing import Callable, Mapping
+
+import plotly.graph_objects as go
+from plotly.offline import get_plotlyjs
+
+from backend.errors import LSMError
+from backend.io.atomic import atomic_path
+
+from . import figures as F
+
+CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome")
+FIG_SIZE = {"table1": (1100, None), "w2_histograms": (1000, None)}
+
+CAPTIONS = {
+    "table1": "Macro averages over (map, query) rows whose ground truth is non-empty (rows with 0/0 skipped and "
+              "counted); micro values pool TP, FP, FN over the same rows (methods.md §3.4).",
+    "intra_ratios": "c_l^m = d(E_l) / d(E_map), d(E) = mean |1 - cos(e, mean E)| over a seeded per-label subsample. "
+                    "Below 1: the label is tighter than the map average (methods.md §4).",
+    "w2_histograms": "Squared 2-Wasserstein distance between the Gaussians of (map, label) sets from different maps; "
+                     "matching = same label. Dashed lines: medians (methods.md §5).",
+    "w2_labels": "Per label: W2 of its matching and non-matching pairs; sorted by the Kruskal-Wallis H between the "
+                 "two groups; whiskers 1.5 IQR, outliers hidden; triangles mark the most / least frequent labels.",
+    "f1_vs_cell_size": "Macro F1 after re-voxelising each map to a coarser cell (weighted mean features, majority "
+                       "labels; methods.md §6).",
+    "map_size_vs_cell_size": "Map size = N voxels x D x bits per value, mean over the maps of a method.",
+}
+
+CSS = """
+body{font-family:Helvetica,Arial,sans-serif;margin:0;color:#111;background:#fafafa}
+header{background:#1f2937;color:#fff;padding:14px 24px}
+header h1{margin:0;font-size:20px} header p{margin:4px 0 0;font-size:13px;color:#d1d5db}
+.sim{background:#fef3c7;border:1px solid #f59e0b;color:#78350f;padding:8px 14px;margin:12px 24px;border-radius:4px;
+     font-weight:bold}
+.simtag{color:#b45309;font-size:12px;font-weight:bold;margin-left:8px}
+main{padding:0 24px 40px} section{background:#fff;border:1px solid #e5e7eb;border-radius:6px;margin:16px 0;padding:12px 16px}
+h2{font-size:16px;margin:4px 0 8px} .cap{font-size:12px;color:#4b5563;margin:4px 0 8px}
+table.t{border-collapse:collapse;font-size:12px} table.t td,table.t th{border:1px solid #e5e7eb;padding:3px 8px;text-align:left}
+table.t th{background:#f3f4f6} code{font-size:12px}
+nav a{margin-right:12px;font-size:13px}
+"""
+
+
+def find_browser() -> str | None:
+    """The Chromium used for PNG/SVG export: ``$BROWSER_PATH`` if set, else the system one."""
+    env = os.environ.get("BROWSER_PATH")
+    if env:
+        return env if Path(env).is_file() else None
+    for c in CHROMIUM_CANDIDATES:
+        if Path(c).is_file():
+            return c
+    found = shutil.which("chromium") or shutil.which("chromium-browser")
+    return found
+
+
+def _run(coro):
+    """Run a coroutine to completion, also from inside a running event loop (in a helper thread)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    box: dict = {}
+
+    def target():
+        try:
+            box["v"] = asyncio.run(coro)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
+            box["e"] = e
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join()
+    if "e" in box:
+        raise box["e"]
+    return box.get("v")
+
+
+def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=("png", "svg"),
+                  progress: Callable[[float, str], object] | None = None, timeout: float = 120) -> list[Path]:
+    """Render each figure to ``folder/<name>.<fmt>`` with kaleido and the system Chromium (one
+    browser for all); files are written atomically. Raises LSMError when no browser is found."""
+    import kaleido
+
+    browser = find_browser()
+    if browser is None:
+        raise LSMError("no Chromium found for PNG/SVG export; install chromium or set BROWSER_PATH",
+                       field="figures")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    jobs = [(name, fmt) for name in figs for fmt in formats]
+    written: list[Path] = []
+
+    async def go_all():
+        async with kaleido.Kaleido(n=1, mathjax=False, path=browser, timeout=timeout) as k:
+            for i, (name, fmt) in enumerate(jobs):
+                fig = figs[name]
+                w = fig.layout.width or FIG_SIZE.get(name, (1000, None))[0] or 1000
+                h = fig.layout.height or 500
+                data = await k.calc_fig(fig, opts={"format": fmt, "width": int(w), "height": int(h)})
+                target = folder / f"{name}.{fmt}"
+                with atomic_path(target) as tmp:
+                    tmp.write_bytes(data)
+                written.append(target)
+                if progress is not None:
+                    progress((i + 1) / len(jobs), f"figure {name}.{fmt}")
+
+    _run(go_all())
+    return written
+
+
+def _table_html(rows, cols) -> str:
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
+    body = []
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c)
+            if isinstance(v, float):
+                v = "n/a" if v != v else f"{v:.4g}"
+            cells.append(f"<td>{html.escape(str(v if v is not None else ''))}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table class='t'><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bool) -> str:
+    """The report page as one HTML string (plotly.js inlined once)."""
+    sim = (f"<div class='sim'>{html.escape(F.SIM_NOTE)}. Every number on this page describes the simulated "
+           f"benchmark.</div>") if simulated else ""
+    tag = "<span class='simtag'>[simulated maps]</span>" if simulated else ""
+    opts = tables.get("options", {})
+    vers = tables.get("versions", {})
+    maps = tables.get("maps", [])
+    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>LSM Inspector report"
+             f"{' (SIMULATED maps)' if simulated else ''}</title><style>{CSS}</style>"
+             f"<script type='text/javascript'>{get_plotlyjs()}</script></head><body>",
+             "<header><h1>LSM Inspector: evaluation report</h1>"
+             f"<p>{len(maps)} maps, preset <b>{html.escape(str(opts.get('preset', '')))}</b>, modes "
+             f"{html.escape(', '.join(opts.get('modes', [])))}; lsm-inspector {html.escape(str(vers.get('lsm_inspector', '')))}"
+             f"</p></header>", sim, "<main>"]
+    nav = [("maps", "Maps"), ("table1", "Table I")] + [(k, k.replace("_", " ")) for k in figs if k != "table1"] + \
+        [("options", "Options")]
+    parts.append("<nav>" + "".join(f"<a href='#{k}'>{html.escape(v)}</a>" for k, v in nav) + "</nav>")
+    parts.append(f"<section id='maps'><h2>Maps{tag}</h2>" + _table_html(
+        maps, ["map", "scene", "method", "encoder", "dim", "cell_size", "n_voxels", "dtype", "simulated",
+               "query_encoder"]) + "</section>")
+    for name, fig in figs.items():
+        cap = CAPTIONS.get(name, CAPTIONS["w2_labels"] if name.startswith("w2_labels") else "")
+        div = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"fig_{name}",
+                          config={"displaylogo": False, "responsive": True})
+        parts.append(f"<section id='{name}'><h2>{html.escape(fig.layout.title.text or name)}{tag}</h2>"
+                     f"<p class='cap'>{html.escape(cap)} Files: <code>figures/{name}.png</code>, "
+                     f"<code>figures/{name}.svg</code>.</p>{div}</section>")
+    skipped = tables.get("skipped") or []
+    parts.append(f"<section id='options'><h2>Options and versions{tag}</h2><p class='cap'>Every option of the run "
+                 f"(methods.md §8 lists the reference-code compatibility ones).</p><pre>"
+                 f"{html.escape(json.dumps(opts, indent=1))}</pre><pre>{html.escape(json.dumps(vers, indent=1))}</pre>"
+                 + (("<p class='cap'>Skipped:</p><ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in skipped[:200])
+                     + "</ul>") if skipped else "") + "</section>")
+    parts.append(f"</main>{sim}</body></html>")
+    return "".join(parts)
+
+
+def write_report(tables: Mapping, out_dir: str | Path, *, simulated: bool, images: bool = True,
+                 progress: Callable[[float, str], object] | None = None) -> list[Path]:
+    """Write ``report.html`` and (``images``) ``figures/*.png|svg`` into ``out_dir``.
+
+    ``tables``: ``backend.evaluation.summary_dict(result)`` (or any mapping with the same keys).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs = F.all_figures(tables, simulated=simulated)
+    target = out / "report.html"
+    with atomic_path(target) as tmp:
+        tmp.write_text(report_html(tables, figs, simulated=simulated), encoding="utf-8")
+    written = [target]
+    if images:
+        written += render_images(figs, out / "figures", progress=progress)
+    return written
