@@ -274,12 +274,13 @@ class AppState:
 
     def __init__(self, paths: Sequence[str | Path], *, encoder_id: str | None = None, force_encoder: bool = False,
                  eval_dir: str | Path | None = None, export_dir: str | Path | None = None, max_loaded: int = 4,
-                 viewer: "vw.Viewer | None" = None) -> None:
+                 viewer: "vw.Viewer | None" = None, eval_options: dict | None = None) -> None:
         self.lock = threading.RLock()
         self.events = EventBus()
         self.encoder_id = encoder_id
         self.force_encoder = bool(force_encoder)
         self.eval_dir = Path(eval_dir) if eval_dir else None
+        self.eval_options = dict(eval_options or {})  # keyword arguments of backend.evaluation.evaluate
         self.export_dir = Path(export_dir) if export_dir else Path.cwd() / "exports"
         self.max_loaded = max(2, int(max_loaded))
         self.viewer = viewer
@@ -323,6 +324,8 @@ class AppState:
         self._class_jobs: OrderedDict[tuple, Job] = OrderedDict()
         self.eval_job: Job | None = None
         self.eval_result: dict | None = None
+        self._eval_figs = None
+        self.closing = False
 
         if viewer is not None:
             viewer.on_click(self._on_click)
@@ -977,6 +980,7 @@ class AppState:
         return evalcache.status(self, start=start)
 
     def close(self) -> None:
+        self.closing = True
         if self.viewer is not None:
             self.viewer.stop()
 

@@ -225,6 +225,7 @@ async function setView(rerun) {
     if (r.query) renderQuery(r.query); else if (r.legend) renderLegend(r.legend);
     if (r.query) { loadPanels(); loadClasses(); }
     updateHash();
+    if (rerun) refreshEval();
   } catch (e) { toast(e.message); }
   finally { busy(false); }
 }
@@ -477,7 +478,10 @@ async function refreshEval() {
   prog.classList.add("hidden");
   if (r.status === "error") { $("#eval-sub").textContent = "evaluation failed: " + r.error; for (const id of ["intra-plot", "w2-plot", "box-plot", "res-plot"]) emptyPlot(id, r.error); return; }
   if (r.status !== "done") { $("#eval-sub").textContent = r.message || ""; for (const id of ["intra-plot", "w2-plot", "box-plot", "res-plot"]) emptyPlot(id, r.message || "not available"); return; }
-  $("#eval-sub").textContent = r.source ? `from ${r.source}` : "";
+  const mm = UI.mapsById[UI.mainId];
+  $("#w2-sub").textContent = mm ? `${mm.method} (${mm.encoder})` : "";
+  const ms = (r.summary && r.summary.inter_summary || []).map((x) => `${x.method}: W2 ratio ${fmt(x.ratio, 2)}`).join(" · ");
+  $("#eval-sub").textContent = (r.source ? `lsm eval result (${r.source})` : "") + (ms ? " · " + ms : "");
   $("#eval-sub").title = r.out_dir ? `lsm eval output: ${r.out_dir}` : "";
   const figs = r.figures || {};
   const place = { intra: "intra-plot", w2: "w2-plot", box: "box-plot", resolution: "res-plot" };
@@ -485,9 +489,11 @@ async function refreshEval() {
     const f = figs[k];
     if (!f || f.empty) { emptyPlot(id, (f && f.empty) || "not available for this map set"); continue; }
     $("#" + id).innerHTML = "";
-    const layout = Object.assign({}, f.layout || {}, { autosize: true, height: undefined, width: undefined, font: FONT,
-      margin: { l: 50, r: 12, t: 28, b: 44 } });
-    if (layout.title && typeof layout.title === "object") layout.title = Object.assign({}, layout.title, { font: { size: 12 } });
+    const layout = Object.assign({}, f.layout || {}, { autosize: true, font: FONT, paper_bgcolor: "#fff", plot_bgcolor: "#fff" });
+    layout.margin = { l: 56, r: 14, t: k === "box" ? 40 : 24, b: k === "box" ? 110 : 60 };
+    layout.legend = Object.assign({}, layout.legend || {}, { font: { size: 10 } });
+    for (const ax of Object.keys(layout).filter((a) => /^[xy]axis\d*$/.test(a)))
+      layout[ax] = Object.assign({ gridcolor: "#eef0f3", zerolinecolor: "#d0d4da" }, layout[ax]);
     Plotly.react(id, f.data || [], layout, PLOT_CFG);
   }
 }

@@ -24,6 +24,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 pytestmark = pytest.mark.timeout(300)
 
+# the paper's evaluation restricted to one mode and one coarser cell size, to keep the test fast
+LIGHT_EVAL = {"modes": ("threshold",), "resolutions": (0.2,)}
+
 
 @pytest.fixture(scope="module")
 def maps(tmp_path_factory):
@@ -32,7 +35,8 @@ def maps(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dash(maps, tmp_path_factory):
-    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports")) as d:
+    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports"),
+                           eval_options=LIGHT_EVAL) as d:
         yield d
 
 
@@ -396,10 +400,49 @@ def test_view_compare(client, dash, maps):
 
 
 # ------------------------------------------------------------------------------------------ eval
-def test_eval_status(client):
-    r = client.get("/api/eval?start=false")
-    assert r.status_code == 200
-    assert r.json()["status"] in ("idle", "running", "done", "error")
+def test_eval_computed_in_background_and_cached(client, dash, maps):
+    r = client.get("/api/eval?start=false").json()
+    assert r["status"] == "idle" and "not computed" in r["message"]
+    r = client.get("/api/eval").json()
+    assert r["status"] in ("running", "done")
+    t0 = time.time()
+    while r["status"] == "running":
+        assert 0.0 <= r["progress"] <= 1.0
+        assert time.time() - t0 < 240, r
+        time.sleep(1.0)
+        r = client.get("/api/eval").json()
+    assert r["status"] == "done", r
+    assert r["source"] == "computed in the background"
+    out = r["out_dir"]
+    for f in ("summary.json", "intra.csv", "inter_pairs.csv.gz", "resolution.csv", "queryability.csv", "report.html"):
+        assert os.path.isfile(os.path.join(out, f)), f
+    assert out.startswith(str(maps[0].parent / "_eval"))
+    figs = r["figures"]
+    assert figs["intra"]["data"] and figs["resolution"]["data"]
+    # one map per method here: no inter-map pairs, and the panel says why
+    assert "two or more maps" in figs["w2"]["empty"] and "empty" in figs["box"]
+    summary = json.load(open(os.path.join(out, "summary.json")))
+    assert summary["simulated"] is True and {row["map"] for row in summary["intra"]} == {"room01_sim-a", "room01_sim-b"}
+
+
+def test_eval_dir_option(client, maps, tmp_path):
+    """`--eval DIR` reads an existing `lsm eval` output instead of computing."""
+    from app.state import AppState
+
+    from backend.errors import LSMError
+
+    t0 = time.time()
+    while client.get("/api/eval").json()["status"] == "running":  # the cached run of the previous test
+        assert time.time() - t0 < 240
+        time.sleep(1.0)
+
+    st = AppState([maps[0].parent], eval_dir=tmp_path)
+    with pytest.raises(LSMError, match="summary.json"):
+        st.eval_status()
+    cache = next((maps[0].parent / "_eval").iterdir())
+    st2 = AppState([maps[0].parent], eval_dir=cache)
+    r = st2.eval_status()
+    assert r["status"] == "done" and r["source"].startswith("--eval") and r["figures"]["intra"]["data"]
 
 
 # ------------------------------------------------------------------------------------------ export

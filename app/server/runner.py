@@ -38,7 +38,8 @@ class Dashboard:
 
     def __init__(self, maps: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8000,
                  encoder: str | None = None, force_encoder: bool = False, eval_dir: str | Path | None = None,
-                 export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0) -> None:
+                 export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0,
+                 eval_options: dict | None = None) -> None:
         import uvicorn
 
         from app.server import create_app
@@ -51,7 +52,7 @@ class Dashboard:
         self.viewer = Viewer(host="127.0.0.1", port=viewer_port)
         try:
             self.state = AppState(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
-                                  export_dir=export_dir, viewer=self.viewer)
+                                  export_dir=export_dir, viewer=self.viewer, eval_options=eval_options)
         except BaseException:
             self.viewer.stop()
             raise
