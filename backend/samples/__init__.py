@@ -1,0 +1,154 @@
+"""Simulated sample maps: procedural houses mapped by two simulated mapping methods.
+
+These maps are SIMULATED. No Matterport3D scan or CLIP model is involved: houses are built from
+trimesh primitives (``houses``), voxelised at a cell size with ground-truth mpcat40 labels,
+instances and RGB (``voxelise``), and given per-voxel features made from the bundled sentence
+encoder's embeddings of the objects' captions, corrupted the way image-based fusion
+(``vlmaps-sim``) or 3D-aware fusion (``openscene-sim``) would (``features``). Every constant is in
+:class:`SimParams`.
+
+    >>> from backend.samples import make_house, simulate
+    >>> from backend.encoders import get_encoder
+    >>> m = simulate(make_house(0), "vlmaps-sim", 0.05, seed=0, encoder=get_encoder("minilm"))
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import Cancelled, LSMError
+from ..latent_map import LatentMap, MapMeta
+from .catalogue import STYLES, all_captions
+from .features import caption_embeddings, simulate_features
+from .houses import House, SceneObject, make_house
+from .params import METHODS, SimParams, params_table
+from .voxelise import Voxels, voxelise
+
+__all__ = ["METHODS", "SimParams", "House", "SceneObject", "Voxels", "make_house", "voxelise", "simulate",
+           "generate_samples", "house_seeds", "map_filename", "params_table", "all_captions", "STYLES",
+           "MANIFEST", "SIMULATED_NOTE"]
+
+MANIFEST = "manifest.json"
+SIMULATED_NOTE = ("SIMULATED map: a procedural house with a simulated mapping method "
+                  "(features from sentence-encoder caption embeddings); not a real scan")
+
+Progress = Callable[[float, str], object] | None
+
+
+def house_seeds(seed: int, houses: int) -> list[int]:
+    """Seeds of the houses of a sample set: house k gets a seed drawn from (seed, k)."""
+    return [int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0] % 1_000_000_007) for k in range(houses)]
+
+
+def map_filename(house: str, method: str, cell_size: float) -> str:
+    return f"{house}_{method}_{cell_size:g}.lsm.h5"
+
+
+def simulate(house: House, method: str, cell_size: float, seed: int = 0, encoder=None, *,
+             params: SimParams | None = None, progress: Progress = None) -> LatentMap:
+    """Map ``house`` with the simulated ``method`` at ``cell_size`` metres; returns a LatentMap.
+
+    ``encoder`` defaults to the bundled ``minilm``. The voxelisation is cached on the house, so
+    simulating both methods at one cell size voxelises once.
+    """
+    if method not in METHODS:
+        raise LSMError(f"unknown simulated method {method!r}; expected one of {', '.join(METHODS)}",
+                       field="method")
+    cs = float(cell_size)
+    if not (0.005 <= cs <= 1.0):
+        raise LSMError(f"cell size {cell_size} m is out of range; expected 0.005 to 1.0 m", field="cell_size")
+    if encoder is None:
+        from ..encoders import get_encoder
+
+        encoder = get_encoder("minilm")
+    p = params or SimParams()
+    if progress:
+        progress(0.0, f"{house.name}: voxelising at {cs:g} m")
+    vox = voxelise(house, cs, params=p, seed=seed)
+    sub = (lambda f, msg: progress(0.2 + 0.8 * f, msg)) if progress else None
+    feats, weights, info = simulate_features(house, vox, method, encoder, seed=seed, params=p, progress=sub)
+    objs = house.objects
+    labels = np.array([o.label for o in objs], np.int16)[vox.obj]
+    instances = np.array([o.instance for o in objs], np.int32)[vox.obj]
+    extra = {
+        "note": SIMULATED_NOTE,
+        "generator": "backend.samples",
+        "seed": int(seed),
+        "house": house.summary(),
+        "objects": house.object_table(),
+        "voxels_dropped": vox.n_dropped,
+        "simulation": info,
+        "params": p.to_dict(),
+    }
+    meta = MapMeta(method=method, encoder=encoder.id, label_set="mpcat40", scene=house.name,
+                   sources=(f"simulated:{house.name}:seed={house.seed}",), simulated=True, extra=extra)
+    return LatentMap(vox.indices, feats, cs, vox.origin, labels, instances, vox.rgb, weights, meta)
+
+
+def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float = 0.05, seed: int = 0,
+                     methods: Sequence[str] = METHODS, params: SimParams | None = None, encoder=None,
+                     progress: Progress = None) -> list[dict]:
+    """Write one ``.lsm.h5`` per (house, method) and ``manifest.json`` to ``out_dir``.
+
+    Returns the manifest rows (house, method, encoder, cell_size, seed, n_voxels, file, ...).
+    Same arguments give byte-identical files. ``progress(fraction, message)`` may return False
+    to cancel (raises :class:`Cancelled`).
+    """
+    from ..io import write_map
+    from ..io.atomic import write_text_atomic
+
+    methods = list(dict.fromkeys(methods))
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise LSMError(f"unknown method {', '.join(bad) or '(none)'}; expected one or more of {', '.join(METHODS)}",
+                       field="methods")
+    if not isinstance(houses, (int, np.integer)) or houses < 1 or houses > 100:
+        raise LSMError(f"houses must be 1 to 100, got {houses}", field="houses")
+    if not (0.005 <= float(cell_size) <= 1.0):
+        raise LSMError(f"cell size {cell_size} m is out of range; expected 0.005 to 1.0 m", field="cell_size")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise LSMError("expected a directory for the sample maps", path=out)
+    out.mkdir(parents=True, exist_ok=True)
+    p = params or SimParams()
+
+    def report(frac: float, msg: str) -> None:
+        if progress and progress(min(1.0, frac), msg) is False:
+            raise Cancelled()
+
+    if encoder is None:
+        from ..encoders import get_encoder
+
+        report(0.0, "loading the text encoder")
+        encoder = get_encoder("minilm")
+    caption_embeddings(encoder)
+    rows: list[dict] = []
+    steps = houses * len(methods)
+    for k, hs in enumerate(house_seeds(seed, houses)):
+        name = f"house{k:02d}"
+        report(k * len(methods) / steps, f"{name}: building")
+        house = make_house(hs, name=name, params=p)
+        for j, method in enumerate(methods):
+            step = k * len(methods) + j
+            sub = lambda f, msg, step=step: report((step + 0.9 * f) / steps, f"{name} {msg}")  # noqa: E731
+            m = simulate(house, method, cell_size, seed, encoder, params=p, progress=sub)
+            fname = map_filename(name, method, cell_size)
+            report((step + 0.9) / steps, f"{name}: writing {fname}")
+            write_map(m, out / fname)
+            rows.append({"house": name, "method": method, "encoder": encoder.id, "cell_size": float(cell_size),
+                         "seed": int(seed), "n_voxels": m.n, "file": fname, "simulated": True,
+                         "house_seed": int(hs), "floor_area_m2": round(house.floor_area, 2),
+                         "n_objects": len(house.objects), "n_categories": len(house.categories())})
+        house.cache.clear()
+    manifest = {
+        "format": "lsm-samples-manifest", "version": 1, "simulated": True, "note": SIMULATED_NOTE,
+        "args": {"houses": int(houses), "cell_size": float(cell_size), "seed": int(seed), "methods": methods},
+        "maps": rows,
+    }
+    write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=False) + "\n")
+    report(1.0, f"{len(rows)} maps written")
+    return rows

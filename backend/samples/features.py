@@ -1,0 +1,222 @@
+"""The two simulated mapping methods: per-voxel features from caption embeddings, corrupted.
+
+For voxel i (owner object o, position p, n_i observations) with caption embeddings e (unit rows of
+the real text encoder) the stored feature is
+
+    signal_i = sum_k W_ik e_k  +  room_weight * c_room(i)
+    f_i      = norm_scale * mean_alpha_i * (signal_i + v * V(p_i) + s_obs * n_i^-gamma * eps_i)
+               / sqrt(|signal_i|^2 + v^2 + s_obs^2),        v = g * view_weight
+
+- W (boundary mixing): W = (1 - bleed_mix) * own + bleed_mix * bled, where ``own`` is the voxel's
+  area share of each object surface inside it (several objects share a coarse voxel) and ``bled``
+  is the same after a Gaussian blur of every object's surface area with standard deviation
+  g * bleed_sigma_m (what image-based fusion does at object boundaries), both row-normalised.
+- c_room: the embedding of the room phrase ("a kitchen").
+- V(p): low-frequency view-dependent noise, sqrt(2/K) sum_k cos(w_k . p + phi_k) u_k with random
+  frequencies w_k ~ N(0, 1/view_length^2) and random unit directions u_k: smooth in space.
+- eps_i: per-voxel noise of unit expected norm; a share ``semantic_share`` of its variance lies in
+  the span of the caption vocabulary (semantic confusion: its top ``semantic_rank`` singular
+  directions), the rest is isotropic, drawn in a random ``iso_rank``-dimensional orthonormal
+  subspace (its variance along any fixed direction, hence its effect on cosines, is that of fully
+  isotropic noise, at a fraction of the random draws).
+- s_obs = g * voxel_noise; gamma = noise_obs_exponent (0.5: independent views average out).
+- n_i = 1 + Poisson(obs_per_m2 * area_i * coverage(p_i)); mean_alpha_i is the mean of n_i draws of
+  alpha ~ U(alpha_min, 1): the norm behaves like a weighted running mean (noisy for few views).
+- g = 1 + deg(cell), deg = scale_sensitivity * |log10(cell / native_cell_m)|^scale_exponent: 1 for
+  vlmaps-sim, growing away from 0.02 m for openscene-sim (1.4 at 0.05 m, 3.5 at 0.2 m).
+
+Weights stored with the map: the sum of the observation confidences, n_i * mean_alpha_i.
+All arithmetic is float32 (numpy/torch GEMMs), chunked over voxels; the result is cast to float16.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy import ndimage
+from scipy.special import erf
+
+from ..errors import LSMError
+from .catalogue import all_captions
+from .houses import House
+from .params import METHODS, SimParams
+from .voxelise import Voxels
+
+CHUNK = 32768
+_EMB: dict[str, dict[str, np.ndarray]] = {}
+_SVD: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+_EMB_LOCK = threading.Lock()
+
+Progress = Callable[[float, str], object] | None
+
+__all__ = ["SimParams", "METHODS", "caption_embeddings", "simulate_features", "mixing_weights"]
+
+
+def caption_embeddings(encoder) -> dict[str, np.ndarray]:
+    """Unit embeddings of the whole caption vocabulary, encoded once in one fixed batch.
+
+    Encoding the same list in the same order every time keeps embeddings (and so the maps)
+    bit-identical whichever houses are generated.
+    """
+    with _EMB_LOCK:
+        if encoder.id not in _EMB:
+            caps = all_captions()
+            v = np.asarray(encoder.encode(caps), np.float32)
+            if v.shape != (len(caps), encoder.dim):
+                raise LSMError(f"encoder {encoder.id!r} returned {v.shape}, expected ({len(caps)}, {encoder.dim})",
+                               field="encoder")
+            v /= np.linalg.norm(v, axis=1, keepdims=True)
+            _EMB[encoder.id] = dict(zip(caps, v))
+            t = torch.linalg.svd(torch.from_numpy(v), full_matrices=False)
+            _SVD[encoder.id] = (t.S.numpy().astype(np.float64), t.Vh.numpy())
+        return _EMB[encoder.id]
+
+
+def _semantic_basis(encoder, rank: int) -> np.ndarray:
+    """(r, D) rows spanning the caption vocabulary, scaled so z @ basis (z ~ N(0, I)) has unit E|.|^2."""
+    caption_embeddings(encoder)
+    sv, vt = _SVD[encoder.id]
+    r = min(rank, len(sv))
+    return (sv[:r, None] * vt[:r] / math.sqrt(float((sv[:r] ** 2).sum()))).astype(np.float32)
+
+
+def _rownorm(m: sp.csr_matrix) -> sp.csr_matrix:
+    s = np.asarray(m.sum(axis=1)).ravel()
+    inv = np.where(s > 0, 1.0 / np.maximum(s, 1e-30), 0.0).astype(np.float32)
+    return sp.csr_matrix(sp.diags(inv) @ m, dtype=np.float32)
+
+
+def mixing_weights(vox: Voxels, sigma_m: float, mix: float) -> sp.csr_matrix:
+    """(N, n_objects) row-stochastic object weights: own surface share blended with the bled share."""
+    own = _rownorm(vox.comp)
+    sv = sigma_m / vox.cell_size
+    if sv < 0.3 or mix <= 0:
+        return own
+    m = int(math.ceil(3 * sv))
+    idx = vox.indices.astype(np.int64)
+    shape = tuple(int(x) for x in idx.max(axis=0) + 1)
+    vol = np.full(shape, -1, np.int32)
+    vol[idx[:, 0], idx[:, 1], idx[:, 2]] = np.arange(vox.n, dtype=np.int32)
+    csc = vox.comp.tocsc()
+    rows, cols, vals = [], [], []
+    for o in range(csc.shape[1]):
+        r = csc.indices[csc.indptr[o]:csc.indptr[o + 1]]
+        if len(r) == 0:
+            continue
+        a = csc.data[csc.indptr[o]:csc.indptr[o + 1]]
+        loc = idx[r]
+        lo = np.maximum(loc.min(axis=0) - m, 0)
+        hi = np.minimum(loc.max(axis=0) + m + 1, shape)
+        dense = np.zeros(tuple(hi - lo), np.float32)
+        rel = loc - lo
+        dense[rel[:, 0], rel[:, 1], rel[:, 2]] = a
+        blur = ndimage.gaussian_filter(dense, sigma=sv, mode="constant", truncate=3.0)
+        sub = vol[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        hit = sub >= 0
+        rr, vv = sub[hit], blur[hit]
+        ok = vv > 1e-3 * float(vv.max())
+        rows.append(rr[ok])
+        cols.append(np.full(int(ok.sum()), o, np.int32))
+        vals.append(vv[ok])
+    bled = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=vox.comp.shape)
+    return sp.csr_matrix((1 - mix) * own + mix * _rownorm(bled), dtype=np.float32)
+
+
+def _fourier(rng: np.random.Generator, k: int, length: float) -> tuple[np.ndarray, np.ndarray]:
+    return (rng.standard_normal((k, 3)) / length).astype(np.float32), rng.uniform(0, 2 * np.pi, k).astype(np.float32)
+
+
+def _field(pos: torch.Tensor, omega: np.ndarray, phase: np.ndarray) -> torch.Tensor:
+    """(m, K) random Fourier features sqrt(2/K) cos(w . p + phi): a unit-variance smooth field basis."""
+    z = torch.addmm(torch.from_numpy(phase), pos, torch.from_numpy(np.ascontiguousarray(omega.T)))
+    return torch.cos(z).mul_(math.sqrt(2.0 / len(phase)))
+
+
+def simulate_features(house: House, vox: Voxels, method: str, encoder, *, seed: int = 0,
+                      params: SimParams | None = None, progress: Progress = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Features (N, D) float16 and weights (N,) float32 of ``method`` for a voxelised house."""
+    if method not in METHODS:
+        raise LSMError(f"unknown simulated method {method!r}; expected one of {', '.join(METHODS)}", field="method")
+    p = params or SimParams()
+    g = lambda name: p.get(name, method)  # noqa: E731
+    cs = vox.cell_size
+    grow = 1.0 + p.degradation(method, cs)
+    mcode = METHODS.index(method)
+    emb = caption_embeddings(encoder)
+    dim = encoder.dim
+    objs = house.objects
+    e_obj = np.stack([emb[o.caption] for o in objs])
+    room_vec = np.stack([emb[r.caption] for r in house.rooms])
+    c_obj = np.stack([room_vec[list(o.rooms)].mean(axis=0) for o in objs])
+    c_obj /= np.linalg.norm(c_obj, axis=1, keepdims=True)
+
+    basis = _semantic_basis(encoder, p.semantic_rank)
+    r = basis.shape[0]
+    q = g("semantic_share")
+
+    # cell-size independent random fields (the same house looks alike at every cell size)
+    rf = np.random.default_rng([int(seed), int(house.seed), mcode, 1])
+    K = p.view_terms
+    om_v, ph_v = _fourier(rf, K, g("view_length_m"))
+    dirs_iso = rf.standard_normal((K, dim)).astype(np.float32)
+    dirs_sem = (torch.from_numpy(rf.standard_normal((K, r)).astype(np.float32)) @ torch.from_numpy(basis)).numpy()
+    dirs = math.sqrt(1 - q) * dirs_iso / np.linalg.norm(dirs_iso, axis=1, keepdims=True) + \
+        math.sqrt(q) * dirs_sem / np.linalg.norm(dirs_sem, axis=1, keepdims=True)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    om_c, ph_c = _fourier(rf, K, 1.5)
+    iso = torch.linalg.qr(torch.from_numpy(rf.standard_normal((dim, p.iso_rank)).astype(np.float32))).Q.T
+    # one noise basis: z (m, r + iso_rank) @ noise_basis has unit expected squared norm
+    noise_basis = torch.cat([math.sqrt(q) * torch.from_numpy(basis), math.sqrt(1 - q) * iso / math.sqrt(p.iso_rank)])
+
+    rv = np.random.default_rng([int(seed), int(house.seed), mcode, int(round(cs * 1e6)), 2])
+    tg = torch.Generator().manual_seed(int(rv.integers(2**62)))  # torch draws the bulk normals (faster)
+    pos = torch.from_numpy(vox.positions.astype(np.float32))
+    # observations and the running mean of their confidences
+    cov_min = g("coverage_min")
+    fc = _field(pos, om_c, ph_c).sum(dim=1).numpy().astype(np.float64)
+    cover = cov_min + (1 - cov_min) * 0.5 * (1 + erf(fc / math.sqrt(2)))
+    ceiling = np.array([o.label_name == "ceiling" for o in objs])[vox.obj]
+    cover = np.where(ceiling, cover * g("ceiling_coverage"), cover)
+    n_obs = 1 + rv.poisson(g("obs_per_m2") * vox.area.astype(np.float64) * cover)
+    amin = g("alpha_min")
+    mu, sd = (1 + amin) / 2, (1 - amin) / math.sqrt(12)
+    alpha = np.clip(mu + sd / np.sqrt(n_obs) * rv.standard_normal(vox.n), amin, 1.0).astype(np.float32)
+
+    if progress:
+        progress(0.05, f"{method}: boundary mixing")
+    W = mixing_weights(vox, g("bleed_sigma_m") * grow, g("bleed_mix"))
+    s_obs = g("voxel_noise") * grow
+    noise_scale = (s_obs * n_obs.astype(np.float32) ** (-g("noise_obs_exponent"))).astype(np.float32)
+    noise_basis = noise_basis.contiguous()
+    w_room, w_view = g("room_weight"), g("view_weight") * grow
+    scale = g("norm_scale")
+
+    out = np.empty((vox.n, dim), np.float16)
+    mix_basis = torch.cat([w_view * torch.from_numpy(dirs), noise_basis])
+    t_room = torch.from_numpy(c_obj.astype(np.float32))
+    t_owner = torch.from_numpy(vox.obj.astype(np.int64))
+    t_ns = torch.from_numpy(noise_scale)
+    t_gain = torch.from_numpy((scale * alpha).astype(np.float32))
+    rn = noise_basis.shape[0]
+    with torch.inference_mode():
+        for s in range(0, vox.n, CHUNK):
+            e = min(vox.n, s + CHUNK)
+            sig = torch.from_numpy(np.asarray(W[s:e] @ e_obj, dtype=np.float32))
+            sig.add_(t_room[t_owner[s:e]], alpha=w_room)
+            denom = torch.linalg.vector_norm(sig, dim=1).square_().add_(w_view ** 2 + s_obs ** 2).sqrt_()
+            # view-dependent field and per-voxel noise in one GEMM: [V | n^-gamma z] @ [v dirs; s_obs basis]
+            z = torch.cat([_field(pos[s:e], om_v, ph_v), torch.randn((e - s, rn), generator=tg).mul_(t_ns[s:e, None])],
+                          dim=1)
+            sig.addmm_(z, mix_basis)
+            sig.mul_((t_gain[s:e] / denom)[:, None])
+            out[s:e] = sig.half().numpy()
+            if progress:
+                progress(0.1 + 0.9 * e / vox.n, f"{method}: features")
+    weights = (n_obs * alpha).astype(np.float32)
+    info = {"degradation": round(p.degradation(method, cs), 6), "mean_observations": float(n_obs.mean())}
+    return out, weights, info
