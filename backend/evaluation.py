@@ -293,33 +293,73 @@ def _map_names(maps: Sequence[LatentMap]) -> list[str]:
     return out
 
 
-def postprocess_cropped(m: LatentMap, mask: np.ndarray, pp) -> np.ndarray:
-    """``backend.query.postprocess`` computed on the bounding box of the mask only.
+def _dilate_cross(a: np.ndarray) -> np.ndarray:
+    """One binary dilation with the 6-connected cross (outside the array counts as False)."""
+    out = a.copy()
+    for ax in range(a.ndim):
+        lo = [slice(None)] * a.ndim
+        hi = [slice(None)] * a.ndim
+        lo[ax], hi[ax] = slice(1, None), slice(None, -1)
+        out[tuple(lo)] |= a[tuple(hi)]
+        out[tuple(hi)] |= a[tuple(lo)]
+    return out
 
-    Closing, blur + threshold and dilation only reach ``pad`` cells beyond the mask (the same
-    margin the query engine pads with), so running them on the mask's bounding box grown by that
-    margin gives the same voxels as the full grid, much faster for small objects. Top-down and
-    ``none`` post-processing are delegated unchanged.
+
+def _erode_cross(a: np.ndarray) -> np.ndarray:
+    """One binary erosion with the 6-connected cross (outside counts as False, as scipy's default)."""
+    out = a.copy()
+    for ax in range(a.ndim):
+        lo = [slice(None)] * a.ndim
+        hi = [slice(None)] * a.ndim
+        lo[ax], hi[ax] = slice(1, None), slice(None, -1)
+        out[tuple(lo)] &= a[tuple(hi)]
+        out[tuple(hi)] &= a[tuple(lo)]
+        edge = [slice(None)] * a.ndim
+        edge[ax] = 0
+        out[tuple(edge)] = False
+        edge[ax] = -1
+        out[tuple(edge)] = False
+    return out
+
+
+def postprocess_fast(m: LatentMap, mask: np.ndarray, pp) -> np.ndarray:
+    """``backend.query.postprocess`` for ``where="3d"``, same voxels, faster.
+
+    Two exact shortcuts: (1) closing, blur + threshold and dilation only reach ``pad`` cells
+    beyond the mask (the margin the query engine pads with), so they run on the mask's bounding box
+    grown by that margin; (2) binary closing / dilation with the 6-connected cross are done with
+    array shifts (iterated, outside = False as in scipy.ndimage). The Gaussian blur is
+    scipy.ndimage.gaussian_filter as in the query engine. Top-down and ``none`` post-processing
+    are delegated unchanged. Tested equal to ``backend.query.postprocess``.
     """
-    from .query import CROSS_3D, _grid_ops, postprocess
+    from scipy import ndimage
 
-    if pp.where != "3d" or not pp.active:
-        return postprocess(m, mask, pp)
+    from .query import postprocess
+
     mask = np.asarray(mask, bool)
-    if not mask.any():
+    if pp.where != "3d" or not pp.active or not mask.any():
         return postprocess(m, mask, pp)
     pad = (pp.closing_iterations if pp.closing else 0) + (pp.dilation_iterations if pp.dilation else 0) + \
         (int(np.ceil(pp.sigma * pp.truncate)) if pp.blur else 0) + 1
     sel = m.indices[mask]
-    lo = sel.min(axis=0) - pad
-    hi = sel.max(axis=0) + pad + 1
-    shape = hi - lo
+    lo = sel.min(axis=0) - 2 * pad
+    hi = sel.max(axis=0) + 2 * pad + 1
     inside = np.all((m.indices >= lo) & (m.indices < hi), axis=1)
+    g = np.zeros(tuple((hi - lo).tolist()), bool)
+    loc_m = sel - lo
+    g[loc_m[:, 0], loc_m[:, 1], loc_m[:, 2]] = True
+    if pp.closing:
+        for _ in range(pp.closing_iterations):
+            g = _dilate_cross(g)
+        for _ in range(pp.closing_iterations):
+            g = _erode_cross(g)
+    if pp.blur:
+        b = ndimage.gaussian_filter(g.astype(np.float32), sigma=pp.sigma, truncate=pp.truncate)
+        g = b > 0.5 if pp.threshold else b > 0
+    if pp.dilation:
+        for _ in range(pp.dilation_iterations):
+            g = _dilate_cross(g)
     loc = m.indices[inside] - lo
-    dense = np.zeros(tuple(shape.tolist()), bool)
-    loc_m = m.indices[mask] - lo
-    dense[loc_m[:, 0], loc_m[:, 1], loc_m[:, 2]] = True
-    g = _grid_ops(dense, pp, CROSS_3D)
     out = np.zeros(m.n, bool)
     out[inside] = g[loc[:, 0], loc[:, 1], loc[:, 2]]
     return out
@@ -358,7 +398,7 @@ def _query_rows(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: Ev
             elif mode == "vlmaps":
                 raw = run_query(m, q.text, enc, mode="vlmaps", templates=opts.templates, negatives=opts.negatives,
                                 postprocess_opts=PostProcess(where="none"), force_encoder=force).mask
-                mask = postprocess_cropped(m, raw, pp)
+                mask = postprocess_fast(m, raw, pp)
             else:
                 mask = run_query(m, q.text, enc, mode=mode, templates=opts.templates, force_encoder=force).mask
             c = confusion_counts(mask, truth, ev)
@@ -437,7 +477,19 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
     overrides the maps' recorded encoders (``force_encoder`` accepts a different id of the same
     dimension, as ``lsm query``). ``jobs``: threads over maps and over W2 pairs.
     ``progress(fraction, message)``: returning False cancels (raises :class:`Cancelled`).
+    All numeric work runs with one torch thread per job (``jobs`` Python threads over maps and W2
+    pairs), which is fastest when cores are shared.
     """
+    from .metrics.distinctness import torch_threads
+
+    with torch_threads(1):
+        return _evaluate(maps, options=options, preset=preset, modes=modes, queries=queries, templates=templates,
+                         subsample=subsample, seed=seed, resolutions=resolutions, encoder=encoder,
+                         force_encoder=force_encoder, jobs=jobs, progress=progress, **kw)
+
+
+def _evaluate(maps, *, options, preset, modes, queries, templates, subsample, seed, resolutions, encoder,
+              force_encoder, jobs, progress, **kw) -> EvalResult:
     t_start = time.perf_counter()
     if not maps:
         raise LSMError("no maps to evaluate", field="maps")

@@ -327,7 +327,12 @@ def w2_samples(X1, X2, *, mean_term: str = "squared") -> float:
 
 
 @contextlib.contextmanager
-def _torch_threads(n: int):
+def torch_threads(n: int):
+    """Run torch with ``n`` intra-op threads inside the block (restored after).
+
+    Parallel work here uses Python threads with one torch thread each: LAPACK calls with several
+    OpenMP threads slow down badly when the cores are shared with other processes.
+    """
     old = torch.get_num_threads()
     try:
         torch.set_num_threads(max(1, n))
@@ -344,6 +349,7 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
     one GEMM of F_i^T against the factors of all its partners, then one small symmetric
     eigenproblem per pair; ``jobs`` threads share the sets (torch releases the GIL).
     ``progress(fraction, message)`` is called as sets finish; returning False cancels.
+    Runs with one torch thread per job (see :func:`torch_threads`).
     """
     _check_mean_term(mean_term)
     n = len(fits)
@@ -414,12 +420,13 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
     order = [int(i) for i in np.argsort(-work, kind="stable")]  # biggest first balances the threads
     jobs = max(1, int(jobs))
     if jobs == 1:
-        for i in order:
-            do_set(i)
-            if cancelled.is_set():
-                break
+        with torch_threads(1):
+            for i in order:
+                do_set(i)
+                if cancelled.is_set():
+                    break
     else:
-        with _torch_threads(1), ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="lsm-w2") as ex:
+        with torch_threads(1), ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="lsm-w2") as ex:
             futs = [ex.submit(do_set, i) for i in order]
             try:
                 for f in futs:
