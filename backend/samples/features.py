@@ -23,7 +23,7 @@ the real text encoder) the stored feature is
 - n_i = 1 + Poisson(obs_per_m2 * area_i * coverage(p_i)); mean_alpha_i is the mean of n_i draws of
   alpha ~ U(alpha_min, 1): the norm behaves like a weighted running mean (noisy for few views).
 - g = 1 + deg(cell), deg = scale_sensitivity * |log10(cell / native_cell_m)|^scale_exponent: 1 for
-  vlmaps-sim, growing away from 0.02 m for openscene-sim (1.4 at 0.05 m, 3.5 at 0.2 m).
+  vlmaps-sim, growing away from 0.02 m for openscene-sim (1.3 at 0.05 m, 3.0 at 0.2 m).
 
 Weights stored with the map: the sum of the observation confidences, n_i * mean_alpha_i.
 All arithmetic is float32 (numpy/torch GEMMs), chunked over voxels; the result is cast to float16.
@@ -168,7 +168,7 @@ def simulate_features(house: House, vox: Voxels, method: str, encoder, *, seed: 
     dirs = math.sqrt(1 - q) * dirs_iso / np.linalg.norm(dirs_iso, axis=1, keepdims=True) + \
         math.sqrt(q) * dirs_sem / np.linalg.norm(dirs_sem, axis=1, keepdims=True)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    om_c, ph_c = _fourier(rf, K, 1.5)
+    om_c, ph_c = _fourier(rf, K, p.coverage_length_m)
     iso = torch.linalg.qr(torch.from_numpy(rf.standard_normal((dim, p.iso_rank)).astype(np.float32))).Q.T
     # one noise basis: z (m, r + iso_rank) @ noise_basis has unit expected squared norm
     noise_basis = torch.cat([math.sqrt(q) * torch.from_numpy(basis), math.sqrt(1 - q) * iso / math.sqrt(p.iso_rank)])

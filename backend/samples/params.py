@@ -67,12 +67,14 @@ class SimParams:
 
     # ---------------------------------------------------------------- voxelisation
     sample_spacing_frac: float = _doc(
-        "every triangle is sampled on a regular barycentric lattice whose sub-triangle edges are at most this "
-        "fraction of the cell size; a sample marks its voxel occupied, so each surface becomes a 26-connected "
+        "every triangle is sampled in rows parallel to its longest edge, samples and rows at most this fraction "
+        "of the cell size apart; a sample marks its voxel occupied, so each surface becomes a 26-connected "
         "shell about one voxel thick", 0.5, "voxels")
     visible_only: bool = _doc(
-        "keep only voxels next to air reachable from the rooms (what a camera could see); drops the hidden "
-        "insides of composed primitives", True, "voxels")
+        "keep only voxels with one of their 26 neighbours in the air reachable from the rooms (what a camera "
+        "could see); drops the hidden insides of composed primitives", True, "voxels")
+    rgb_noise: float = _doc("standard deviation of the per-voxel colour noise (0-255 units) added to the object "
+                            "colour and its surface pattern", 4.0, "voxels")
 
     # ---------------------------------------------------------------- simulated mapping methods
     norm_scale: dict[str, float] = _doc(
@@ -125,10 +127,10 @@ class SimParams:
         "cell size at which the method is at its best", _pm(0.05, 0.02), "method")
     scale_sensitivity: dict[str, float] = _doc(
         "scale sensitivity: deg = scale_sensitivity x |log10(cell / native_cell_m)|^scale_exponent; "
-        "bleed_sigma_m, view_weight and voxel_noise are multiplied by (1 + deg)", _pm(0.0, 2.5), "method")
+        "bleed_sigma_m, view_weight and voxel_noise are multiplied by (1 + deg)", _pm(0.0, 2.0), "method")
     scale_exponent: float = _doc(
         "exponent of the scale sensitivity (2: mild near the native cell size, strong a decade away)", 2.0, "method")
-    rgb_noise: float = _doc("standard deviation of the per-voxel colour noise (0-255 units)", 4.0, "method")
+    coverage_length_m: float = _doc("length scale of the coverage field", 1.5, "method")
 
     def get(self, name: str, method: str) -> float:
         """Value of a per-method parameter for ``method``."""
@@ -156,15 +158,27 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+GROUPS = (("house", "House layout"), ("voxels", "Voxelisation"), ("method", "Simulated mapping methods"))
+
+
 def params_table(params: SimParams | None = None) -> str:
-    """Markdown table of every SimParams field: name, value (per method where it differs), meaning."""
+    """Markdown tables of every SimParams field with its value(s) and meaning, one table per group."""
     p = params or SimParams()
-    rows = ["| parameter | vlmaps-sim | openscene-sim | meaning |", "|---|---|---|---|"]
-    for f in fields(p):
-        v = getattr(p, f.name)
-        if isinstance(v, dict):
-            a, b = _fmt(v["vlmaps-sim"]), _fmt(v["openscene-sim"])
+    out = []
+    for group, title in GROUPS:
+        fs = [f for f in fields(p) if f.metadata["group"] == group]
+        out.append(f"#### {title}\n")
+        if group == "method":
+            out += ["| parameter | vlmaps-sim | openscene-sim | meaning |", "|---|---|---|---|"]
         else:
-            a = b = _fmt(v)
-        rows.append(f"| `{f.name}` | {a} | {b} | {f.metadata['doc']} |")
-    return "\n".join(rows) + "\n"
+            out += ["| parameter | value | meaning |", "|---|---|---|"]
+        for f in fs:
+            v = getattr(p, f.name)
+            doc = f.metadata["doc"].replace("|", "\\|")
+            if group == "method":
+                a, b = (_fmt(v["vlmaps-sim"]), _fmt(v["openscene-sim"])) if isinstance(v, dict) else (_fmt(v),) * 2
+                out.append(f"| `{f.name}` | {a} | {b} | {doc} |")
+            else:
+                out.append(f"| `{f.name}` | {_fmt(v)} | {doc} |")
+        out.append("")
+    return "\n".join(out)

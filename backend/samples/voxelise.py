@@ -1,16 +1,15 @@
 """Surface voxelisation of a procedural house at a given cell size.
 
-Every triangle of every object's trimesh parts is sampled on a regular barycentric lattice: the
-triangle is cut into n x n congruent sub-triangles whose edges are at most
-``sample_spacing_frac x cell`` (0.5), and each lattice point marks its voxel occupied and carries
-an equal share of the triangle's area (and colour). Neighbouring lattice points, also across a
-shared edge and across the intersection of two touching parts, are less than a cell apart, so their
-voxels touch: every connected surface becomes a 26-connected shell about one voxel thick. (This is
-``trimesh.remesh.subdivide`` done in closed form: the same points, without building the mesh.)
+Every triangle of every object's trimesh parts is sampled regularly (:func:`lattice_points`: rows
+parallel to its longest edge, samples at most ``sample_spacing_frac x cell`` = half a cell apart);
+each sample marks its voxel occupied and carries an equal share of the triangle's area (and
+colour). Neighbouring samples, also across a shared edge and across the intersection of two
+touching parts, are less than a cell apart, so their voxels touch: every connected surface becomes
+a 26-connected shell about one voxel thick.
 
-Only voxels that a camera in the rooms could see are kept (``visible_only``): voxels with a
-6-neighbour in the air reachable from the rooms (a 6-connected flood fill of the empty cells from
-seeds at mid-height). Hidden faces inside composed primitives (the inside of a sofa, the underside
+Only voxels that a camera in the rooms could see are kept (``visible_only``): voxels with one of
+their 26 neighbours in the air reachable from the rooms (a 6-connected flood fill of the empty cells
+from seeds at mid-height). Hidden faces inside composed primitives (the inside of a sofa, the underside
 of a cabinet standing on the floor) are dropped, as they are in a real RGB-D map.
 
 A voxel that several objects pass through goes to the one with the highest priority
@@ -125,34 +124,46 @@ def voxelise(house: House, cell_size: float, *, params: SimParams | None = None,
 
 
 def lattice_points(tri: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Regular barycentric samples of triangles (T, 3, 3): points (P, 3), their triangle (P,), area (P,).
+    """Regular samples of triangles (T, 3, 3): points (P, 3), their triangle (P,), area share (P,).
 
-    Triangle t is cut into n_t x n_t congruent sub-triangles, n_t = ceil(longest edge / spacing);
-    its (n_t + 1)(n_t + 2) / 2 lattice points share its area equally. Points of an axis-aligned
-    triangle keep its constant coordinate exactly.
+    Triangle abc, with ab its longest edge, is sampled in rows parallel to ab: row j of
+    n = ceil(height / spacing) + 1 rows runs from a + t (c - a) to b + t (c - b), t = j / (n - 1), with
+    points at most ``spacing`` apart (the last row is the vertex c). Neighbouring samples are less
+    than 1.2 x spacing apart whatever the triangle's shape, so slivers cost no more than their area.
+    The samples of a triangle share its area equally. An axis-aligned triangle's samples keep its
+    constant coordinate exactly.
     """
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac = b - a, c - a
-    edge = np.max(np.stack([np.linalg.norm(ab, axis=1), np.linalg.norm(ac, axis=1),
-                            np.linalg.norm(c - b, axis=1)]), axis=0)
-    area = 0.5 * np.linalg.norm(np.cross(ab, ac), axis=1)
-    n = np.maximum(1, np.ceil(edge / spacing - 1e-9)).astype(np.int64)
-    pts, owner, w = [], [], []
-    for k in np.unique(n):
-        rows = np.nonzero(n == k)[0]
-        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
-        ok = (i + j) <= k
-        s, t = (i[ok] / k), (j[ok] / k)
-        m = len(s)
-        pts.append((a[rows, None, :] + s[None, :, None] * ab[rows, None, :] + t[None, :, None] * ac[rows, None, :])
-                   .reshape(-1, 3))
-        owner.append(np.repeat(rows, m))
-        w.append(np.repeat(area[rows] / m, m))
-    return np.concatenate(pts), np.concatenate(owner), np.concatenate(w)
+    e = np.stack([np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1), np.linalg.norm(tri[:, 2] - tri[:, 1], axis=1),
+                  np.linalg.norm(tri[:, 0] - tri[:, 2], axis=1)], 1)
+    k = np.argmax(e, axis=1)  # edge k runs from vertex k to vertex k+1
+    rows_t = np.arange(len(tri))
+    a, b, c = tri[rows_t, k], tri[rows_t, (k + 1) % 3], tri[rows_t, (k + 2) % 3]
+    ab = e[rows_t, k]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    height = np.where(ab > 0, 2 * area / np.maximum(ab, 1e-300), 0.0)
+    n_rows = np.ceil(height / spacing - 1e-9).astype(np.int64) + 1
+    # rows: triangle, fraction t from edge ab (t = 0) to vertex c (t = 1)
+    r_tri = np.repeat(rows_t, n_rows)
+    first = np.cumsum(n_rows) - n_rows
+    j = np.arange(len(r_tri)) - np.repeat(first, n_rows)
+    t = np.where(n_rows[r_tri] > 1, j / np.maximum(n_rows[r_tri] - 1, 1), 1.0)
+    n_pts = np.ceil((1 - t) * ab[r_tri] / spacing - 1e-9).astype(np.int64) + 1
+    # points along each row
+    p_row = np.repeat(np.arange(len(r_tri)), n_pts)
+    p_first = np.cumsum(n_pts) - n_pts
+    i = np.arange(len(p_row)) - np.repeat(p_first, n_pts)
+    s = np.where(n_pts[p_row] > 1, i / np.maximum(n_pts[p_row] - 1, 1), 0.0)
+    pt = r_tri[p_row]
+    tt = t[p_row][:, None]
+    start = a[pt] + tt * (c[pt] - a[pt])
+    end = b[pt] + tt * (c[pt] - b[pt])
+    pts = start + s[:, None] * (end - start)
+    count = np.bincount(pt, minlength=len(tri))
+    return pts, pt, area[pt] / count[pt]
 
 
 def _visible(idx3: np.ndarray, house: House, origin: np.ndarray, cs: float) -> np.ndarray:
-    """Mask of voxels with a 6-neighbour in the air reachable from the rooms."""
+    """Mask of voxels with one of their 26 neighbours in the air reachable from the rooms."""
     shape = tuple(int(x) + 2 for x in idx3.max(axis=0) + 1)
     occ = np.zeros(shape, bool)
     occ[idx3[:, 0], idx3[:, 1], idx3[:, 2]] = True
@@ -168,7 +179,7 @@ def _visible(idx3: np.ndarray, house: House, origin: np.ndarray, cs: float) -> n
     seeds = np.concatenate(seeds)
     ids = np.unique(lab[seeds[:, 0], seeds[:, 1], seeds[:, 2]])
     air = np.isin(lab, ids[ids > 0])
-    near = ndimage.binary_dilation(air, structure=ndimage.generate_binary_structure(3, 1))
+    near = ndimage.binary_dilation(air, structure=STRUCT26)
     return near[idx3[:, 0], idx3[:, 1], idx3[:, 2]]
 
 

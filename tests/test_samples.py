@@ -1,0 +1,272 @@
+"""Simulated sample maps: determinism, ground truth, and that the simulation is neither trivial nor broken.
+
+Real parts throughout: houses from trimesh primitives, features from the bundled minilm encoder's
+embeddings of the captions. Kept small: one one-room house (at 0.02 m and 0.2 m), one house of the
+default set at the default 0.05 m, and a 2-house set at 0.2 m.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from backend.io import read_map
+from backend.labels import UNLABELED, VOID, mpcat40
+from backend.metrics import aggregate, average_precision, confusion_counts
+from backend.query import run_query, segment
+from backend.samples import (METHODS, SimParams, generate_samples, house_seeds, make_house, params_table,
+                             simulate)
+
+ROOT = Path(__file__).resolve().parents[1]
+SOFA = mpcat40().id_of("sofa")
+
+
+def macro_f1(m, encoder) -> float:
+    """40-label segmentation macro F1 over the labels present (void/unlabeled excluded)."""
+    pred = segment(m, encoder)
+    rows = [confusion_counts(pred == lab, m.labels == lab) for lab in np.unique(m.labels)
+            if lab not in (VOID, UNLABELED)]
+    return aggregate(rows)["f1"]
+
+
+@pytest.fixture(scope="module")
+def one_room():
+    return make_house(0, kind="one-room")
+
+
+@pytest.fixture(scope="module")
+def room_maps(one_room, minilm):
+    return {(meth, cs): simulate(one_room, meth, cs, 0, minilm) for cs in (0.02, 0.2) for meth in METHODS}
+
+
+@pytest.fixture(scope="module")
+def house_maps(minilm):
+    """house00 of the default set at the default 0.05 m, both methods."""
+    h = make_house(house_seeds(0, 1)[0], name="house00")
+    return h, {meth: simulate(h, meth, 0.05, 0, minilm) for meth in METHODS}
+
+
+@pytest.fixture(scope="module")
+def sample_set(tmp_path_factory, minilm):
+    out = tmp_path_factory.mktemp("samples")
+    rows = generate_samples(out, houses=2, cell_size=0.2, seed=0, encoder=minilm)
+    return out, rows
+
+
+# ------------------------------------------------------------------------------------------ houses
+def test_default_houses_layout_and_categories():
+    cats = set()
+    for k, s in enumerate(house_seeds(0, 6)):
+        h = make_house(s, name=f"house{k:02d}")
+        assert h.floor_area >= 60.0
+        assert {r.kind for r in h.rooms} == {"living", "kitchen", "bedroom", "bathroom", "office"}
+        names = h.categories()
+        assert {"wall", "floor", "ceiling", "door", "window"} <= names
+        assert {"sofa", "cushion", "table", "chair", "bed", "toilet", "sink", "counter", "tv_monitor"} <= names
+        assert names & {"bathtub", "shower"}
+        assert names & {"curtain", "blinds"}
+        # every object carries a caption and a real mpcat40 label, and stays inside its room
+        ids = [o.instance for o in h.objects]
+        assert ids == list(range(1, len(ids) + 1))
+        for o in h.objects:
+            assert o.caption and 1 <= o.label <= 40
+            if o.label_name in ("wall", "door", "window", "floor", "ceiling"):
+                continue
+            r = h.rooms[o.rooms[0]]
+            (x0, y0, z0), (x1, y1, z1) = o.bounds()
+            assert r.x0 - 0.02 <= x0 and x1 <= r.x1 + 0.02 and r.y0 - 0.02 <= y0 and y1 <= r.y1 + 0.02, o.caption
+            assert -0.01 <= z0 and z1 <= h.height + 0.01, o.caption
+        # walls have door and window openings; at least one door per inner room
+        assert sum(o[4] == "door" for w in h.walls for o in w.openings) >= 5
+        assert sum(o[4] == "window" for w in h.walls for o in w.openings) >= 5
+        cats |= names
+    assert len(cats) >= 25, sorted(cats)
+
+
+def test_houses_are_seeded():
+    a, b, c = make_house(11), make_house(11), make_house(12)
+    key = lambda h: ([(r.kind, r.x0, r.y0, r.x1, r.y1) for r in h.rooms],  # noqa: E731
+                     [(o.caption, np.round(o.bounds(), 6).tolist()) for o in h.objects])
+    assert key(a) == key(b)
+    assert key(a) != key(c)
+    assert house_seeds(0, 3) == house_seeds(0, 3) and house_seeds(0, 3) != house_seeds(1, 3)
+
+
+# ------------------------------------------------------------------------------------------ ground truth
+@pytest.mark.parametrize("which", ["room0.02", "house0.05"])
+def test_ground_truth_labels_and_connected_instances(which, room_maps, house_maps, one_room):
+    if which == "room0.02":
+        house, m = one_room, room_maps[("vlmaps-sim", 0.02)]
+    else:
+        house, m = house_maps[0], house_maps[1]["vlmaps-sim"]
+    placed = {o.instance: o.label for o in house.objects}
+    assert set(np.unique(m.labels)) <= set(placed.values())
+    # each voxel's label is the label of its instance's object
+    lut = np.zeros(max(placed) + 1, np.int16)
+    for i, lab in placed.items():
+        lut[i] = lab
+    assert np.all(m.instances >= 1)
+    assert np.array_equal(m.labels, lut[m.instances])
+    # every instance is one 26-connected component
+    order = np.argsort(m.instances, kind="stable")
+    ids, starts = np.unique(m.instances[order], return_index=True)
+    for i, rows in zip(ids, np.split(order, starts[1:])):
+        loc = m.indices[rows] - m.indices[rows].min(axis=0)
+        vol = np.zeros(tuple(loc.max(axis=0) + 1), bool)
+        vol[tuple(loc.T)] = True
+        _, n = ndimage.label(vol, structure=np.ones((3, 3, 3), bool))
+        assert n == 1, f"instance {i} ({house.objects[i - 1].caption}) has {n} components"
+    # most objects survive voxelisation; big structure is present
+    assert len(ids) >= 0.9 * len(house.objects)
+
+
+def test_map_contents_and_metadata(house_maps):
+    house, maps = house_maps
+    for meth, m in maps.items():
+        assert 100_000 <= m.n <= 400_000
+        assert m.features.dtype == np.float16 and m.dim == 384
+        assert m.meta.encoder == "minilm" and m.meta.simulated and m.meta.method == meth
+        assert m.meta.scene == "house00" and m.meta.label_set == "mpcat40"
+        assert m.labels.dtype == np.int16 and m.instances.dtype == np.int32
+        assert m.rgb.dtype == np.uint8 and m.weights.dtype == np.float32 and np.all(m.weights > 0)
+        assert "SIMULATED" in m.meta.extra["note"]
+        assert m.cell_size == 0.05
+    a, b = maps["vlmaps-sim"], maps["openscene-sim"]
+    assert np.array_equal(a.indices, b.indices) and np.array_equal(a.labels, b.labels)
+    # RGB comes from the object colours: the sofa voxels are near the sofa style's colour
+    sofa = [o for o in house.objects if o.label_name == "sofa"][0]
+    rows = a.instances == sofa.instance
+    assert np.abs(a.rgb[rows].astype(float).mean(axis=0) - np.array(sofa.style.rgb)).max() < 40
+    # norms: LSeg-like running means for vlmaps-sim (below 14.3, varying a lot), larger for openscene-sim
+    na, nb = a.norms, b.norms
+    assert np.percentile(na, 99) < 14.3 and np.percentile(na, 95) / np.percentile(na, 5) > 2
+    assert np.median(nb) > 2 * np.median(na)
+
+
+# ------------------------------------------------------------------------------------------ determinism
+def test_same_seed_same_arrays_different_seed_different_maps(minilm):
+    p = SimParams()
+    a = simulate(make_house(5, kind="one-room"), "vlmaps-sim", 0.1, 0, minilm, params=p)
+    b = simulate(make_house(5, kind="one-room"), "vlmaps-sim", 0.1, 0, minilm, params=p)
+    for name in ("indices", "features", "labels", "instances", "rgb", "weights"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    c = simulate(make_house(5, kind="one-room"), "vlmaps-sim", 0.1, 1, minilm, params=p)  # other noise
+    assert np.array_equal(a.indices, c.indices) and not np.array_equal(a.features, c.features)
+
+
+def test_generate_samples_is_byte_identical(sample_set, tmp_path, minilm):
+    out, rows = sample_set
+    again = generate_samples(tmp_path / "again", houses=2, cell_size=0.2, seed=0, encoder=minilm)
+    assert again == rows
+    assert len(rows) == 4 and {r["method"] for r in rows} == set(METHODS)
+    for r in rows:
+        assert (out / r["file"]).read_bytes() == (tmp_path / "again" / r["file"]).read_bytes(), r["file"]
+    other = generate_samples(tmp_path / "other", houses=1, cell_size=0.2, seed=1, encoder=minilm, methods=["vlmaps-sim"])
+    assert other[0]["house_seed"] != rows[0]["house_seed"]
+    assert (tmp_path / "other" / other[0]["file"]).read_bytes() != (out / rows[0]["file"]).read_bytes()
+
+
+def test_manifest(sample_set):
+    out, rows = sample_set
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["simulated"] is True and man["maps"] == rows
+    assert [r["file"] for r in rows] == ["house00_vlmaps-sim_0.2.lsm.h5", "house00_openscene-sim_0.2.lsm.h5",
+                                         "house01_vlmaps-sim_0.2.lsm.h5", "house01_openscene-sim_0.2.lsm.h5"]
+    for r in rows:
+        assert {"house", "method", "encoder", "cell_size", "seed", "n_voxels", "file"} <= set(r)
+        m = read_map(out / r["file"])
+        assert (m.n, m.meta.method, m.meta.scene, m.cell_size, m.meta.encoder) == \
+            (r["n_voxels"], r["method"], r["house"], r["cell_size"], r["encoder"])
+        assert m.meta.simulated
+
+
+# ------------------------------------------------------------------------------------------ not trivial, not broken
+def test_segmentation_macro_f1_in_range(house_maps, sample_set, minilm):
+    _, maps = house_maps
+    for meth, m in maps.items():
+        assert 0.3 <= macro_f1(m, minilm) <= 0.9, meth
+    out, rows = sample_set
+    for r in rows:
+        assert 0.3 <= macro_f1(read_map(out / r["file"]), minilm) <= 0.9, r["file"]
+
+
+def test_scale_sensitivity_crossover(room_maps, minilm):
+    f = {k: macro_f1(m, minilm) for k, m in room_maps.items()}
+    assert f[("vlmaps-sim", 0.02)] < f[("openscene-sim", 0.02)] - 0.05, f
+    assert f[("vlmaps-sim", 0.2)] > f[("openscene-sim", 0.2)] + 0.05, f
+
+
+def test_couch_retrieves_sofas(house_maps, minilm):
+    _, maps = house_maps
+    for meth, m in maps.items():
+        truth = m.labels == SOFA
+        scores = run_query(m, "couch", minilm, mode="threshold").scores
+        assert average_precision(scores, truth) > 3 * truth.mean(), meth
+
+
+def test_boundary_bleeding_and_noise(room_maps, one_room, minilm):
+    """vlmaps-sim features are pulled towards neighbouring objects at boundaries, more than openscene-sim's."""
+    from backend.samples.features import caption_embeddings
+
+    from scipy.spatial import cKDTree
+
+    emb = caption_embeddings(minilm)
+    own = np.stack([emb[o.caption] for o in one_room.objects])
+    m0 = room_maps[("vlmaps-sim", 0.02)]
+    near = np.zeros(m0.n, bool)  # voxels with a 6-neighbour of another object
+    for off in np.vstack([np.eye(3, dtype=np.int32), -np.eye(3, dtype=np.int32)]):
+        nb = m0.lookup(m0.indices + off)
+        near |= (nb >= 0) & (m0.instances[np.maximum(nb, 0)] != m0.instances)
+    dist, _ = cKDTree(m0.indices[near]).query(m0.indices, distance_upper_bound=5.0)
+    far = ~np.isfinite(dist)  # more than 5 voxels (10 cm) from any object boundary
+    assert near.sum() > 1000 and far.sum() > 1000
+    gaps = {}
+    for meth in METHODS:
+        m = room_maps[(meth, 0.02)]
+        assert np.array_equal(m.instances, m0.instances)
+        f = m.features.astype(np.float32)
+        cos = np.einsum("ij,ij->i", f, own[m.instances - 1]) / m.norms
+        gaps[meth] = float(cos[far].mean() - cos[near].mean())
+        assert gaps[meth] > 0, meth
+    assert gaps["vlmaps-sim"] > gaps["openscene-sim"], gaps
+
+
+def test_unknown_method_and_bad_cell_size(one_room, minilm, tmp_path):
+    from backend.errors import LSMError
+
+    with pytest.raises(LSMError, match="vlmaps-sim"):
+        simulate(one_room, "lseg", 0.05, 0, minilm)
+    with pytest.raises(LSMError, match="cell size"):
+        simulate(one_room, "vlmaps-sim", 0.0, 0, minilm)
+    with pytest.raises(LSMError, match="unknown method"):
+        generate_samples(tmp_path, houses=1, methods=["nope"], encoder=minilm)
+
+
+# ------------------------------------------------------------------------------------------ CLI and docs
+def test_cli(tmp_path, capsys):
+    from app.cli import main
+
+    out = tmp_path / "s"
+    assert main(["samples", "--out", str(out), "--houses", "1", "--cell-size", "0.2", "--methods",
+                 "openscene-sim", "--seed", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "house00_openscene-sim_0.2.lsm.h5" in printed and "SIMULATED" in printed
+    man = json.loads((out / "manifest.json").read_text())
+    assert [r["file"] for r in man["maps"]] == ["house00_openscene-sim_0.2.lsm.h5"] and man["args"]["seed"] == 3
+    assert sorted(p.name for p in out.iterdir()) == ["house00_openscene-sim_0.2.lsm.h5", "manifest.json"]
+    assert main(["samples", "--out", str(out), "--methods", "clip-sim"]) == 2
+    assert "unknown method" in capsys.readouterr().err
+    assert main(["samples", "--out", str(out), "--cell-size", "-1"]) == 2
+
+
+def test_readme_lists_every_parameter():
+    text = (ROOT / "sample_maps" / "README.md").read_text()
+    assert "simulated" in text.lower()
+    assert params_table() in text, "sample_maps/README.md is out of date: paste backend.samples.params_table()"
+    for f in dataclasses.fields(SimParams):
+        assert f"`{f.name}`" in text
