@@ -310,6 +310,8 @@ class AppState:
         self.main_id: str = first
         self.compare_id: str | None = None
         self.colour_by: str = "match"
+        self.cut_mode: str = "auto"  # auto (hide the ceiling) | none | height
+        self.cut_z: float | None = None
         self.score_range: str = "query"  # query | fixed
         self.fixed_range: tuple[float, float] = (0.0, 0.6)
         self.query: QueryParams | None = None
@@ -446,15 +448,42 @@ class AppState:
             self.slots = [SlotState(i) for i in [main_id] + ([compare_id] if compare_id else [])]
             if self.viewer is not None and changed:
                 names = [self.infos[i].as_dict()["name"] for i in [main_id] + ([compare_id] if compare_id else [])]
-                self.viewer.show(ms, names=names, colors=[self._base_colours(m) for m in ms])
+                cut = "auto" if self.cut_mode == "auto" else (None if self.cut_mode == "none" else self.cut_z)
+                self.viewer.show(ms, names=names, colors=[self._base_colours(m) for m in ms], cut=cut)
                 self._shown = (main_id, compare_id)
             q = self.query
         out = {"main_id": main_id, "compare_id": compare_id}
+        if self.viewer is not None:
+            out["cut"] = self.cut_state()
         if q is not None:
             out["query"] = self.run(q)
         else:
             out["legend"] = self.recolour()
         return out
+
+    def set_cut(self, mode: str, z: float | None = None) -> dict:
+        """Height cut of the 3D view: ``auto`` hides the ceiling, ``none`` shows all, ``height`` cuts at ``z``."""
+        if mode not in ("auto", "none", "height"):
+            raise LSMError(f"unknown cut mode {mode!r}; expected auto, none or height", field="mode")
+        if mode == "height" and (z is None or not math.isfinite(z)):
+            raise LSMError("a height cut needs a finite z (metres)", field="z")
+        if self.viewer is None:
+            raise LSMError("no viewer is running", status=409)
+        with self.lock:
+            self.cut_mode, self.cut_z = mode, (float(z) if mode == "height" else None)
+            if mode == "auto":
+                cut = vw.ceiling_cut(self.viewer.clouds)
+            else:
+                cut = self.cut_z
+            self.viewer.set_cut(cut)
+            self.viewer.clear_overlays()
+            return self.cut_state()
+
+    def cut_state(self) -> dict:
+        zr = self.viewer.z_range() if self.viewer is not None else None
+        return {"mode": self.cut_mode, "z": self.viewer.cut if self.viewer is not None else None,
+                "z_min": zr[0] if zr else None, "z_max": zr[1] if zr else None,
+                "auto_z": vw.ceiling_cut(self.viewer.clouds) if self.viewer is not None else None}
 
     def _base_colours(self, m: LatentMap) -> np.ndarray:
         return vw.colour_rgb(m.rgb, m.n) if m.rgb is not None else vw.colour_labels(m.labels, self.label_palette(m), m.n)
@@ -783,9 +812,11 @@ class AppState:
         best = None
         for cloud in self.viewer.clouds:
             m = cloud.latent_map
-            row = vw.ray_pick(cloud.positions, origin, direction, cell_size=m.cell_size)
-            if row is None:
+            shown = cloud.rows
+            k = vw.ray_pick(cloud.positions[shown], origin, direction, cell_size=m.cell_size)
+            if k is None:
                 continue
+            row = int(shown[k])
             t = float(np.dot(cloud.positions[row] - np.asarray(origin), np.asarray(direction)))
             if best is None or t < best[0]:
                 best = (t, cloud.slot, row)
@@ -819,7 +850,9 @@ class AppState:
         boxes = []
         for cloud in self.viewer.clouds:
             m = cloud.latent_map
-            sel = vw.rect_select(cloud.positions, camera, screen_min, screen_max)
+            shown = cloud.rows
+            sel = np.zeros(m.n, bool)
+            sel[shown] = vw.rect_select(cloud.positions[shown], camera, screen_min, screen_max)
             n = int(sel.sum())
             with self.lock:
                 slot = self.slots[cloud.slot] if cloud.slot < len(self.slots) else None

@@ -234,7 +234,11 @@ def rect_select(positions: np.ndarray, cam: CameraPose, screen_min: Sequence[flo
 
 @dataclass
 class MapCloud:
-    """Handle of one map's point cloud in the scene."""
+    """Handle of one map's point cloud in the scene.
+
+    ``positions`` and ``colors`` cover every voxel of the map (N rows); the cloud shows the
+    voxels of ``rows`` (all of them unless a height cut hides some, e.g. the ceiling).
+    """
 
     slot: int
     name: str
@@ -243,6 +247,8 @@ class MapCloud:
     _viewer: "Viewer"
     _cloud: object
     _label: object | None = None
+    _colors: np.ndarray | None = None
+    _rows: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -250,8 +256,14 @@ class MapCloud:
         return self._viewer._world_positions[self.slot]
 
     @property
+    def rows(self) -> np.ndarray:
+        """Rows of the voxels the cloud shows (after the height cut)."""
+        return self._rows if self._rows is not None else np.arange(self.latent_map.n)
+
+    @property
     def colors(self) -> np.ndarray:
-        return self._cloud.colors  # type: ignore[attr-defined]
+        """(N, 3) uint8 colours of every voxel (hidden ones included)."""
+        return self._colors
 
     @colors.setter
     def colors(self, value: np.ndarray) -> None:
@@ -259,12 +271,29 @@ class MapCloud:
         if value.shape != (self.latent_map.n, 3):
             raise ValueError(f"colours must be ({self.latent_map.n}, 3), got {value.shape}")
         with self._viewer._lock:
-            self._cloud.colors = value  # type: ignore[attr-defined]
+            self._colors = value
+            self._cloud.colors = value if self._rows is None else value[self._rows]  # type: ignore[attr-defined]
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         p = self.positions
         return p.min(axis=0), p.max(axis=0)
+
+
+def ceiling_cut(clouds: Sequence["MapCloud"]) -> float | None:
+    """World height just below the ceiling of the shown maps (from their GT labels), or None."""
+    cuts = []
+    for c in clouds:
+        m = c.latent_map
+        if m.labels is None:
+            continue
+        lab = m.label_set.find("ceiling")
+        if lab is None:
+            continue
+        z = c.positions[m.labels == lab, 2]
+        if z.size >= 50:
+            cuts.append(float(np.percentile(z, 5)) - 0.5 * m.cell_size)
+    return min(cuts) if cuts else None
 
 
 class Viewer:
@@ -294,6 +323,7 @@ class Viewer:
         self._camera_cbs: list[Callable[[int, CameraPose], None]] = []
         self._cameras: dict[int, CameraPose] = {}
         self._pending_pose: dict | None = None
+        self._cut: float | None = None
         self._stopped = False
         srv = self._server
         srv.gui.configure_theme(show_logo=False, show_share_button=False, dark_mode=False)
@@ -377,8 +407,13 @@ class Viewer:
 
     # -------------------------------------------------------------- scene content
     def show(self, maps: Sequence[LatentMap], *, names: Sequence[str] | None = None,
-             colors: Sequence[np.ndarray] | None = None, reset_camera: bool = True) -> list[MapCloud]:
-        """Replace the scene with one point cloud per map, side by side along +x."""
+             colors: Sequence[np.ndarray] | None = None, reset_camera: bool = True,
+             cut: float | Literal["auto", "keep"] | None = "keep") -> list[MapCloud]:
+        """Replace the scene with one point cloud per map, side by side along +x.
+
+        ``cut``: hide voxels above this world height; ``"auto"`` hides the ceiling (from the GT
+        labels, when there are any), ``"keep"`` keeps the current cut, None shows everything.
+        """
         names = list(names) if names is not None else [m.name for m in maps]
         srv = self._server
         with self._lock:
@@ -390,9 +425,10 @@ class Viewer:
             self._clouds, self._world_positions = [], []
             x_next = None
             ref_min = None
+            placed = []
             for slot, m in enumerate(maps):
                 p = m.positions
-                lo, hi = p.min(axis=0), p.max(axis=0)
+                lo = p.min(axis=0)
                 if slot == 0:
                     off = np.zeros(3)
                     ref_min = lo
@@ -401,22 +437,60 @@ class Viewer:
                 world = (p + off).astype(np.float64)
                 x_next = float(world[:, 0].max()) + self._gap + m.cell_size
                 col = colors[slot] if colors is not None else np.full((m.n, 3), 200, np.uint8)
-                cloud = srv.scene.add_point_cloud(
-                    f"/maps/m{slot}", world.astype(np.float32), np.ascontiguousarray(col, np.uint8),
-                    point_size=m.cell_size * self._point_scale, point_shape="square", precision="float32",
-                    point_shading="flat")
+                placed.append((m, off, world, np.ascontiguousarray(col, np.uint8)))
+                self._world_positions.append(world)
+            if cut == "auto":
+                probe = [MapCloud(k, names[k], m, off, self, None, None, col) for k, (m, off, _, col) in
+                         enumerate(placed)]
+                self._cut = ceiling_cut(probe)
+            elif cut != "keep":
+                self._cut = None if cut is None else float(cut)
+            for slot, (m, off, world, col) in enumerate(placed):
+                rows = None if self._cut is None else np.flatnonzero(world[:, 2] <= self._cut)
+                cloud = self._add_cloud(slot, m, world, col, rows)
                 label = None
                 if len(maps) > 1:
                     top = world.max(axis=0)
+                    z_top = min(float(top[2]), self._cut) if self._cut is not None else float(top[2])
                     label = srv.scene.add_label(f"/labels/m{slot}", names[slot],
-                                                position=(float(world[:, 0].mean()), float(top[1]) + 0.3,
-                                                          float(top[2]) + 0.3), anchor="bottom-center")
-                self._world_positions.append(world)
-                self._clouds.append(MapCloud(slot, names[slot], m, off, self, cloud, label))
+                                                position=(float(world[:, 0].mean()), float(top[1]) + 0.3, z_top + 0.3),
+                                                anchor="bottom-center")
+                self._clouds.append(MapCloud(slot, names[slot], m, off, self, cloud, label, col, rows))
             clouds = list(self._clouds)
         if reset_camera:
             self.set_camera("oblique")
         return clouds
+
+    def z_range(self) -> tuple[float, float] | None:
+        b = self.bounds()
+        return None if b is None else (float(b[0][2]), float(b[1][2]))
+
+    def _add_cloud(self, slot: int, m: LatentMap, world: np.ndarray, colors: np.ndarray, rows: np.ndarray | None):
+        pts = world if rows is None else world[rows]
+        col = colors if rows is None else colors[rows]
+        if len(pts) == 0:  # viser needs at least one point; park it out of sight
+            pts, col = world[:1] * 0 - 1e6, colors[:1]
+        return self._server.scene.add_point_cloud(
+            f"/maps/m{slot}", np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(col, np.uint8),
+            point_size=m.cell_size * self._point_scale, point_shape="square", precision="float32",
+            point_shading="flat")
+
+    @property
+    def cut(self) -> float | None:
+        """World height above which voxels are hidden (None: everything shown)."""
+        return self._cut
+
+    def set_cut(self, z: float | None) -> float | None:
+        """Hide the voxels above world height ``z`` (e.g. the ceiling); None shows everything."""
+        with self._lock:
+            self._cut = None if z is None else float(z)
+            for c in self._clouds:
+                world = self._world_positions[c.slot]
+                rows = None if self._cut is None else np.flatnonzero(world[:, 2] <= self._cut)
+                c._rows = rows
+                c._cloud = self._add_cloud(c.slot, c.latent_map, world, c._colors, rows)
+        self._server.flush()
+        return self._cut
 
     def set_colors(self, slot: int, colors: np.ndarray) -> None:
         with self._lock:
@@ -434,7 +508,12 @@ class Viewer:
             if slot >= len(self._clouds) or len(rows) == 0:
                 return
             c = self._clouds[slot]
-            pts = self._world_positions[slot][np.asarray(rows)]
+            rows = np.asarray(rows)
+            if self._cut is not None:
+                rows = rows[self._world_positions[slot][rows, 2] <= self._cut]
+                if len(rows) == 0:
+                    return
+            pts = self._world_positions[slot][rows]
             h = self._server.scene.add_point_cloud(
                 f"/overlay/{key}", pts.astype(np.float32), np.asarray(color, np.uint8),
                 point_size=c.latent_map.cell_size * self._point_scale * scale, point_shape="square",

@@ -68,6 +68,7 @@ async function init() {
   loadViewer(h.cam);
   if (h.cam) { try { await api("POST", "/api/camera", camFromHash(h.cam)); } catch (e) { /* viewer not up yet */ } }
   if (h.col) await setColour(h.col, false);
+  if (h.cut) { $("#cut-mode").value = h.cut === "none" ? "none" : "height"; if (h.cut !== "none") $("#cut-z").value = h.cut; await setCut(); }
   if (h.q) await runQuery();
   refreshEval();
 }
@@ -163,6 +164,8 @@ function bindControls() {
   $("#score-range").addEventListener("change", () => { $("#fixed-range").classList.toggle("hidden", $("#score-range").value !== "fixed"); setColour("score"); });
   $("#range-lo").addEventListener("change", () => setColour("score"));
   $("#range-hi").addEventListener("change", () => setColour("score"));
+  $("#cut-mode").addEventListener("change", () => setCut());
+  $("#cut-z").addEventListener("input", () => { $("#cut-value").textContent = `${Number($("#cut-z").value).toFixed(2)} m`; setCutSoon(); });
   $$("[data-cam]").forEach((b) => b.addEventListener("click", async () => {
     try { await api("POST", "/api/camera", { preset: b.dataset.cam }); } catch (e) { toast(e.message); }
   }));
@@ -223,6 +226,7 @@ async function setView(rerun) {
   try {
     const r = await api("POST", "/api/view", { main_id: UI.mainId, compare_id: UI.compareId });
     if (r.query) renderQuery(r.query); else if (r.legend) renderLegend(r.legend);
+    if (r.cut) renderCut(r.cut);
     if (r.query) { loadPanels(); loadClasses(); }
     updateHash();
     if (rerun) refreshEval();
@@ -280,6 +284,25 @@ async function setColour(v, rerender = true) {
   catch (e) { toast(e.message); }
 }
 
+function renderCut(c) {
+  UI.cut = c;
+  const z = $("#cut-z");
+  if (c.z_min != null) { z.min = c.z_min.toFixed(2); z.max = (c.z_max + 0.05).toFixed(2); }
+  if (c.z != null) z.value = c.z;
+  $("#cut-mode").value = c.mode;
+  $("#cut-mode option[value=auto]").disabled = c.auto_z == null;
+  $("#cut-mode option[value=auto]").textContent = c.auto_z == null ? "hide ceiling (no ceiling labels)" : "hide ceiling";
+  $("#cut-box").classList.toggle("hidden", c.mode !== "height");
+  $("#cut-value").textContent = c.z != null ? `${Number(c.z).toFixed(2)} m` : "–";
+}
+async function setCut() {
+  const mode = $("#cut-mode").value;
+  const body = { mode };
+  if (mode === "height") body.z = Number($("#cut-z").value);
+  try { renderCut(await api("POST", "/api/view/cut", body)); updateHash(); } catch (e) { toast(e.message); }
+}
+const setCutSoon = debounce(setCut, 200);
+
 function renderQuery(r) {
   UI.lastQuery = r;
   document.body.dataset.queryState = "done";
@@ -333,7 +356,8 @@ function renderLegend(leg) {
   const el = $("#legend");
   if (!leg) { el.innerHTML = ""; return; }
   const titles = { match: "Query mask", score: "Similarity", gt: "Ground truth (mpcat40)", rgb: "Voxel colour", confusion: "Against ground truth" };
-  let html = `<div class="title">${titles[leg.colour_by] || leg.colour_by}</div>`;
+  const both = UI.compareId && leg.colour_by !== "score" && leg.colour_by !== "rgb" ? " (both maps)" : "";
+  let html = `<div class="title">${titles[leg.colour_by] || leg.colour_by}${both}</div>`;
   if (leg.colorbar) {
     const cb = leg.colorbar;
     html += `<div class="li" title="${esc(cb.label)}; range ${cb.range === "fixed" ? "fixed" : "per query: 1st to 99th percentile"}">${esc(cb.label)}</div>
@@ -480,7 +504,8 @@ async function refreshEval() {
   if (r.status !== "done") { $("#eval-sub").textContent = r.message || ""; for (const id of ["intra-plot", "w2-plot", "box-plot", "res-plot"]) emptyPlot(id, r.message || "not available"); return; }
   const mm = UI.mapsById[UI.mainId];
   $("#w2-sub").textContent = mm ? `${mm.method} (${mm.encoder})` : "";
-  const ms = (r.summary && r.summary.inter_summary || []).map((x) => `${x.method}: W2 ratio ${fmt(x.ratio, 2)}`).join(" · ");
+  const ms = (r.summary && r.summary.inter_summary || []).filter((x) => x.ratio != null)
+    .map((x) => `${x.method}: median W2² non-matching / matching = ${fmt(x.ratio, 2)}`).join(" · ");
   $("#eval-sub").textContent = (r.source ? `lsm eval result (${r.source})` : "") + (ms ? " · " + ms : "");
   $("#eval-sub").title = r.out_dir ? `lsm eval output: ${r.out_dir}` : "";
   const figs = r.figures || {};
@@ -490,8 +515,11 @@ async function refreshEval() {
     if (!f || f.empty) { emptyPlot(id, (f && f.empty) || "not available for this map set"); continue; }
     $("#" + id).innerHTML = "";
     const layout = Object.assign({}, f.layout || {}, { autosize: true, font: FONT, paper_bgcolor: "#fff", plot_bgcolor: "#fff" });
-    layout.margin = { l: 56, r: 14, t: k === "box" ? 40 : 24, b: k === "box" ? 110 : 60 };
-    layout.legend = Object.assign({}, layout.legend || {}, { font: { size: 10 } });
+    layout.margin = { l: 56, r: 14, t: k === "box" ? 40 : 24, b: k === "box" ? 120 : 118 };
+    layout.legend = k === "box" ? Object.assign({}, layout.legend || {}, { font: { size: 10 } })
+      : { orientation: "h", x: 0, xanchor: "left", y: -0.3, yanchor: "top", font: { size: 9.5 } };
+    for (const ax of Object.keys(layout).filter((a) => /^xaxis\d*$/.test(a)))
+      if (layout[ax].title) layout[ax].title = Object.assign({}, typeof layout[ax].title === "object" ? layout[ax].title : { text: layout[ax].title }, { standoff: 4, font: { size: 11 } });
     for (const ax of Object.keys(layout).filter((a) => /^[xy]axis\d*$/.test(a)))
       layout[ax] = Object.assign({ gridcolor: "#eef0f3", zerolinecolor: "#d0d4da" }, layout[ax]);
     Plotly.react(id, f.data || [], layout, PLOT_CFG);
@@ -608,6 +636,7 @@ function hashString() {
   p.set("gt", q.gt.mode); if (q.gt.mode === "labels") p.set("gtl", q.gt.labels.join(","));
   if (q.gt.include_void) p.set("iv", "1");
   p.set("col", UI.colourBy);
+  if (UI.cut && UI.cut.mode !== "auto") p.set("cut", UI.cut.mode === "height" ? Number(UI.cut.z).toFixed(2) : "none");
   if (UI.camera) p.set("cam", [...UI.camera.position, ...UI.camera.look_at, ...UI.camera.up].map((v) => Number(v).toFixed(3)).join(","));
   return p.toString();
 }

@@ -40,7 +40,8 @@ def maps(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dash(maps, tmp_path_factory):
-    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports")) as d:
+    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports"),
+                           eval_options={"modes": ("threshold",), "resolutions": (0.2,)}) as d:
         yield d
 
 
@@ -75,7 +76,7 @@ def _dismiss_viewer_notice(pg) -> None:
     """Headless Chromium renders WebGL in software and viser says so in a notice; close it."""
     frame = pg.frame_locator("#viewer")
     try:
-        frame.locator(".mantine-Notification-closeButton, .mantine-Notifications-root button").first.click(timeout=5000)
+        frame.locator(".mantine-Notification-root button").first.click(timeout=15_000)
     except Exception:  # noqa: BLE001 - no notice shown
         pass
 
@@ -319,3 +320,12 @@ def test_10_share_link_restores_state(browser_ctx, page, dash, maps):
         assert other.get_attribute("#n-matches", "data-n") == page.get_attribute("#n-matches", "data-n")
     finally:
         other.close()
+
+
+def test_11_distinctness_panels(page):
+    """The eval started in the background when the page opened; its panels appear when it is done."""
+    page.wait_for_function("document.querySelector('#intra-plot').data && document.querySelector('#res-plot').data",
+                           timeout=240_000)
+    assert "lsm eval result" in page.inner_text("#eval-sub")
+    assert "two or more maps" in page.inner_text("#w2-plot")  # one map per method: no W2 pairs, says why
+    shot(page, "11_distinctness_panels")

@@ -376,6 +376,29 @@ def test_camera(client, dash):
 
 
 # ------------------------------------------------------------------------------------------ view
+def test_height_cut(client, dash, maps):
+    from backend.io import read_map
+
+    m = read_map(maps[0])
+    c = client.get("/api/view/cut").json()
+    assert c["mode"] == "auto" and c["auto_z"] is None and c["z"] is None  # the room has no ceiling labels
+    assert c["z_min"] < c["z_max"]
+    c = client.post("/api/view/cut", json={"mode": "height", "z": 1.0}).json()
+    assert c["mode"] == "height" and c["z"] == 1.0
+    cloud = dash.viewer.clouds[0]
+    assert len(cloud.rows) == int((m.positions[:, 2] <= 1.0).sum()) < m.n
+    # a click ray from above now hits the first voxel below the cut, not the top of the wall
+    wall = np.flatnonzero(m.labels == m.label_set.id_of("wall"))
+    top = m.positions[wall[np.argmax(m.positions[wall, 2])]]
+    p = client.post("/api/pick", json={"ray_origin": [top[0], top[1], 10.0], "ray_direction": [0, 0, -1]}).json()
+    assert p["hit"] and p["voxel"]["position"][2] <= 1.0
+    assert client.post("/api/view/cut", json={"mode": "none"}).json()["z"] is None
+    assert len(dash.viewer.clouds[0].rows) == m.n
+    err(client.post("/api/view/cut", json={"mode": "height"}), 400, "z")
+    err(client.post("/api/view/cut", json={"mode": "sideways"}), 422, "mode")
+    client.post("/api/view/cut", json={"mode": "auto"})
+
+
 def test_view_compare(client, dash, maps):
     client.post("/api/query", json={"text": "bed", "mode": "threshold", "threshold": 0.3})
     r = client.post("/api/view", json={"main_id": "room01_sim-a", "compare_id": "room01_sim-b"})

@@ -26,6 +26,16 @@ if TYPE_CHECKING:  # pragma: no cover
     from app.state import AppState
 
 
+# The dashboard's own run: every distinctness number, and queryability / F1 against cell size in
+# segmentation mode only (one GEMM per map; the vlmaps mode's post-processing of 40 queries per
+# map and cell size takes minutes). For every mode, run `lsm eval` and pass its folder as --eval.
+DEFAULT_OPTIONS = {"modes": ("segmentation",)}
+
+
+def options(state: "AppState") -> dict:
+    return {"preset": "paper", **DEFAULT_OPTIONS, **(state.eval_options or {})}
+
+
 def cache_dir(state: "AppState") -> Path:
     first = Path(next(iter(state.infos.values())).path).resolve().parent
     base = first / "_eval"
@@ -36,7 +46,10 @@ def cache_dir(state: "AppState") -> Path:
         probe.unlink()
     except OSError:
         base = Path(tempfile.gettempdir()) / "lsm-inspector-eval"
-    return base / state.eval_key()
+    import hashlib
+
+    opt = hashlib.sha256(json.dumps(options(state), sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return base / f"{state.eval_key()}-{opt}"
 
 
 def _load(folder: Path) -> dict | None:
@@ -69,8 +82,8 @@ def _compute(state: "AppState", out: Path, progress) -> dict:
         progress(0.02 + 0.93 * frac, msg)
         return True
 
-    opts = {"preset": "paper", **(state.eval_options or {})}
-    res = evaluate(maps, encoder=state.encoder_id, force_encoder=state.force_encoder, jobs=1, progress=tick, **opts)
+    res = evaluate(maps, encoder=state.encoder_id, force_encoder=state.force_encoder, jobs=1, progress=tick,
+                   **options(state))
     tables = summary_dict(res)
     progress(0.96, "writing the results")
     with staged_output(out) as tmp:
@@ -185,6 +198,7 @@ def status(state: "AppState", *, start: bool = True) -> dict:
     if res is not None:
         figs = figures(state, res["tables"])
         summ = {"simulated": res["tables"].get("simulated"), "n_maps": len(res["tables"].get("maps") or []),
+                "modes": (res["tables"].get("options") or {}).get("modes"),
                 "inter_summary": [r for r in res["tables"].get("inter_summary") or [] if r.get("kind") == "method"],
                 "timings": res["tables"].get("timings")}
         return {"name": "eval", "status": "done", "progress": 1.0, "message": "", "error": None,

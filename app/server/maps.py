@@ -48,4 +48,19 @@ def labels(state=Depends(get_state)):
 def set_view(req: M.ViewRequest, state=Depends(get_state)) -> dict:
     out = state.show(req.main_id, req.compare_id)
     return {"main_id": out["main_id"], "compare_id": out["compare_id"], "query": out.get("query"),
-            "legend": out.get("legend") or state.legend()}
+            "legend": out.get("legend") or state.legend(), "cut": out.get("cut")}
+
+
+@router.post("/view/cut", response_model=M.CutState,
+             summary="Height cut of the 3D view: hide the ceiling (auto), show everything (none), or cut at z")
+def set_cut(req: M.CutRequest, state=Depends(get_state)):
+    return state.set_cut(req.mode, req.z)
+
+
+@router.get("/view/cut", response_model=M.CutState, summary="The current height cut")
+def get_cut(state=Depends(get_state)):
+    from backend.errors import LSMError
+
+    if state.viewer is None:
+        raise LSMError("no viewer is running", status=409)
+    return state.cut_state()

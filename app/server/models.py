@@ -59,6 +59,20 @@ class ViewRequest(BaseModel):
     compare_id: Optional[str] = Field(None, description="second map shown beside it, same query and camera")
 
 
+class CutRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["auto", "none", "height"] = Field(description="auto: hide the ceiling (GT labels); none: show all")
+    z: Optional[float] = Field(None, description="mode=height: hide voxels above this world height (m)")
+
+
+class CutState(BaseModel):
+    mode: str
+    z: Optional[float] = Field(description="world height (m) above which voxels are hidden; null: none hidden")
+    z_min: Optional[float]
+    z_max: Optional[float]
+    auto_z: Optional[float] = Field(description="the cut that hides the ceiling, when the maps have ceiling labels")
+
+
 class LabelEntry(BaseModel):
     id: int
     name: str

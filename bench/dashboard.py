@@ -1,0 +1,220 @@
+"""Dashboard responsiveness: query -> new colours at the viewer, through the real HTTP API.
+
+A 300k-voxel, 384-d map is made like the sample maps' features (the bundled minilm embeddings of
+the voxels' label names, plus noise and varying norms) over a procedural floor plan; a real
+dashboard (uvicorn + viser) serves it and a websocket client connected through the dashboard's
+``/viewer`` proxy stands in for the browser's 3D view.
+
+Measured for 50 different queries (warm text cache: each query ran once before timing):
+
+- ``http``: from sending ``POST /api/query`` to its response. The route returns only after the
+  new colours were set on the viser point cloud and the message was flushed to the connection.
+- ``ws``: from sending the request to the last websocket message of the burst that follows it
+  arriving at the stand-in viewer (the colour update on the wire, through the proxy).
+
+and for 50 threshold-slider moves (``POST /api/query/threshold``). Targets (issue 5): query
+median <= 300 ms and p95 <= 600 ms; slider median <= 100 ms.
+
+    python bench/dashboard.py [--voxels 300000] [--modes vlmaps,threshold,segmentation]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+FREE_TEXT = ["place to sit", "a white fabric sofa", "something to sleep on", "where to wash hands", "kitchen counter",
+             "a striped cushion", "a wooden dining table", "a potted plant", "a flat screen", "storage for clothes"]
+
+
+def make_map(path: Path, n_target: int, seed: int = 0) -> Path:
+    """A house-like map of about ``n_target`` voxels at 0.05 m with minilm label features."""
+    from backend.encoders import embed_texts, get_encoder
+    from backend.io import write_map
+    from backend.labels import mpcat40
+    from backend.latent_map import LatentMap, MapMeta
+
+    rng = np.random.default_rng(seed)
+    ls = mpcat40()
+    cell = 0.05
+    occupied: dict[int, tuple[int, int]] = {}
+    W, D, H = 420, 320, 52  # 21 m x 16 m x 2.6 m
+    key = lambda x, y, z: (x * D + y) * H + z  # noqa: E731
+
+    def put(xs, ys, zs, lab, inst):
+        for x, y, z in zip(xs.ravel(), ys.ravel(), zs.ravel()):
+            occupied[key(x, y, z)] = (lab, inst)
+
+    gx, gy = np.meshgrid(np.arange(W), np.arange(D), indexing="ij")
+    put(gx, gy, np.zeros_like(gx), ls.id_of("floor"), 1)
+    inst = 2
+    for wx in range(0, W, 105):  # walls on a grid of rooms
+        zz, yy = np.meshgrid(np.arange(1, H), np.arange(D), indexing="ij")
+        put(np.full_like(zz, wx), yy, zz, ls.id_of("wall"), inst)
+        inst += 1
+    for wy in range(0, D, 80):
+        zz, xx = np.meshgrid(np.arange(1, H), np.arange(W), indexing="ij")
+        put(xx, np.full_like(zz, wy), zz, ls.id_of("wall"), inst)
+        inst += 1
+    objects = [i for i in ls.query_ids if ls.names[i] not in ("wall", "floor", "ceiling")]
+    while len(occupied) < n_target:
+        lab = int(rng.choice(objects))
+        sx, sy, sz = rng.integers(6, 36), rng.integers(6, 30), rng.integers(6, 34)
+        x0, y0 = rng.integers(2, W - sx - 2), rng.integers(2, D - sy - 2)
+        xs, ys, zs = np.meshgrid(np.arange(x0, x0 + sx), np.arange(y0, y0 + sy), np.arange(1, 1 + sz), indexing="ij")
+        shell = (xs == x0) | (xs == x0 + sx - 1) | (ys == y0) | (ys == y0 + sy - 1) | (zs == sz)
+        put(xs[shell], ys[shell], zs[shell], lab, inst)
+        inst += 1
+    keys = np.array(sorted(occupied), np.int64)[:n_target]
+    idx = np.stack([keys // (D * H), (keys // H) % D, keys % H], axis=1).astype(np.int32)
+    labels = np.array([occupied[k][0] for k in keys.tolist()], np.int16)
+    insts = np.array([occupied[k][1] for k in keys.tolist()], np.int32)
+    enc = get_encoder("minilm")
+    table = embed_texts(enc, [ls.names[i] if i not in (0, 41) else "object" for i in range(len(ls))])
+    f = table[labels.astype(int)] + 3.0 * rng.standard_normal((len(labels), 384)).astype(np.float32) / np.sqrt(384)
+    f *= rng.uniform(0.5, 2.0, (len(labels), 1)).astype(np.float32)
+    rgb = ls.colors_rgb()[labels.astype(int)]
+    m = LatentMap(idx, f.astype(np.float16), cell, np.zeros(3), labels, insts, rgb, None,
+                  MapMeta(method="bench-sim", encoder="minilm", scene="bench", simulated=True))
+    return write_map(m, path)
+
+
+class StandInViewer:
+    """A websocket client on the dashboard's /viewer proxy that timestamps every message."""
+
+    def __init__(self, url: str) -> None:
+        import viser
+        import websockets.sync.client
+
+        self.ws = websockets.sync.client.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                                 open_timeout=20)
+        self.times: list[float] = []
+        self.sizes: list[int] = []
+        self._lock = threading.Lock()
+        self._stop = False
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                msg = self.ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - closed
+                return
+            with self._lock:
+                self.times.append(time.perf_counter())
+                self.sizes.append(len(msg))
+
+    def last_after(self, t0: float, quiet: float = 0.04, timeout: float = 5.0) -> float | None:
+        """Timestamp of the last message of the burst arriving after ``t0`` (quiet for ``quiet`` s)."""
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            with self._lock:
+                ts = [t for t in self.times if t > t0]
+            if ts and time.perf_counter() - ts[-1] > quiet:
+                return ts[-1]
+            time.sleep(0.005)
+        return None
+
+    def close(self) -> None:
+        self._stop = True
+        self.ws.close()
+
+
+def stats(xs: list[float]) -> str:
+    xs = sorted(xs)
+    med = statistics.median(xs)
+    p95 = xs[min(len(xs) - 1, int(round(0.95 * (len(xs) - 1))))]
+    return f"median {med:7.1f} ms   p95 {p95:7.1f} ms   min {xs[0]:6.1f}   max {xs[-1]:7.1f}   (n={len(xs)})"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--voxels", type=int, default=300_000)
+    ap.add_argument("--modes", default="vlmaps,threshold,segmentation,relevancy")
+    ap.add_argument("--keep", default=None, help="folder to keep the generated map in (reused when present)")
+    args = ap.parse_args()
+
+    import httpx
+
+    from app.server.runner import Dashboard
+    from backend.labels import mpcat40
+
+    folder = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="lsm-bench-"))
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"bench_{args.voxels}.lsm.h5"
+    t = time.perf_counter()
+    if not path.exists():
+        make_map(path, args.voxels)
+        print(f"map: {path} ({args.voxels:,} voxels, 384-d float16) made in {time.perf_counter() - t:.1f} s")
+    ls = mpcat40()
+    queries = [ls.readable(i) for i in ls.query_ids] + FREE_TEXT
+    assert len(queries) == 50
+    dash = Dashboard([path], host="127.0.0.1", port=0).start()
+    try:
+        c = httpx.Client(base_url=dash.url, timeout=120)
+        while not c.get("/api/status").json()["ready"]:
+            time.sleep(0.2)
+        c.post("/api/view", json={"main_id": path.name.removesuffix(".lsm.h5")})
+        viewer = StandInViewer(dash.url.replace("http://", "ws://") + "viewer")
+        time.sleep(1.0)
+        print(f"dashboard {dash.url}  viser 127.0.0.1:{dash.viewer.port}  torch threads: "
+              f"{__import__('torch').get_num_threads()}  cpu count: {os.cpu_count()}")
+        for mode in args.modes.split(","):
+            for q in queries:  # warm the text cache (and everything else) once
+                c.post("/api/query", json={"text": q, "mode": mode})
+            http_ms, ws_ms, server_ms = [], [], []
+            for q in queries:
+                t0 = time.perf_counter()
+                r = c.post("/api/query", json={"text": q, "mode": mode})
+                t1 = time.perf_counter()
+                assert r.status_code == 200, r.text
+                last = viewer.last_after(t0)
+                http_ms.append((t1 - t0) * 1e3)
+                server_ms.append(r.json()["timing_ms"]["total"])
+                if last is not None:
+                    ws_ms.append((last - t0) * 1e3)
+            print(f"\nquery, {mode} mode, 50 queries, warm text cache ({args.voxels:,} voxels)")
+            print(f"  http (response after colours queued): {stats(http_ms)}")
+            print(f"  ws   (colours at the stand-in viewer): {stats(ws_ms)}")
+            print(f"  server time inside the route:           {stats(server_ms)}")
+            med, p95 = statistics.median(ws_ms), sorted(ws_ms)[int(round(0.95 * (len(ws_ms) - 1)))]
+            print(f"  target median <= 300 ms: {med / 300:.2f}x of budget; p95 <= 600 ms: {p95 / 600:.2f}x of budget")
+        # threshold slider
+        c.post("/api/query", json={"text": "sofa", "mode": "threshold", "threshold": 0.25})
+        vals = np.linspace(0.05, 0.7, 50)
+        sl_http, sl_ws = [], []
+        for v in vals:
+            t0 = time.perf_counter()
+            r = c.post("/api/query/threshold", json={"value": float(v)})
+            t1 = time.perf_counter()
+            assert r.status_code == 200, r.text
+            last = viewer.last_after(t0)
+            sl_http.append((t1 - t0) * 1e3)
+            if last is not None:
+                sl_ws.append((last - t0) * 1e3)
+        print(f"\nthreshold slider, 50 moves ({args.voxels:,} voxels)")
+        print(f"  http: {stats(sl_http)}")
+        print(f"  ws:   {stats(sl_ws)}")
+        print(f"  target median <= 100 ms: {statistics.median(sl_ws) / 100:.2f}x of budget")
+        viewer.close()
+    finally:
+        dash.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
