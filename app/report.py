@@ -121,7 +121,13 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
                 if progress is not None:
                     progress((i + 1) / len(jobs), f"figure {name}.{fmt}")
 
-    _run(go_all())
+    try:
+        _run(go_all())
+    except (KeyboardInterrupt, LSMError):
+        raise
+    except Exception as e:  # kaleido / browser failures: one clear message
+        raise LSMError(f"rendering the figures with {browser} failed ({e.__class__.__name__}: {e}); "
+                       f"pass --no-figures to skip them", field="figures") from None
     return written
 
 

@@ -42,6 +42,7 @@ from .resolution import cell_factor, map_bits, revoxelise
 Progress = Callable[[float, str], object] | None
 MODES = ("threshold", "vlmaps", "segmentation", "relevancy")
 PRESETS = ("paper", "reference")
+QUERY_SETS = ("mpcat40", "mpcat40+void")
 
 # ============================================================================================ options
 
@@ -59,8 +60,8 @@ class EvalOptions:
     """Every choice an evaluation run makes. :func:`make_options` builds the two presets.
 
     - ``modes``: query modes evaluated (methods.md §2).
-    - ``queries``: ``"mpcat40"`` (the 40 labels wall..misc; with ``include_void`` also void and
-      unlabeled, 42 rows per map as the reference code does) or a tuple of :class:`Query`.
+    - ``queries``: ``"mpcat40"`` (the 40 labels wall..misc), ``"mpcat40+void"`` (all 42 labels,
+      void and unlabeled included, as the reference code averages) or a tuple of :class:`Query`.
     - ``templates``: template set of the text embeddings for threshold / vlmaps / relevancy;
       ``segmentation_templates`` the one for segmentation (None: the same).
     - ``threshold``: tau of ``threshold`` mode. Threshold-free summaries use the same scores.
@@ -113,7 +114,7 @@ def make_options(name: str = "paper", **overrides) -> EvalOptions:
     if name == "paper":
         base = EvalOptions()
     elif name == "reference":
-        base = EvalOptions(preset="reference", templates="vlmaps", segmentation_templates="none",
+        base = EvalOptions(preset="reference", queries="mpcat40+void", templates="vlmaps", segmentation_templates="none",
                            negatives="labels", postprocess="topdown", absent="zero", include_void=True,
                            subsample=None, normalise=False, w2_mean_term="norm")
     else:
@@ -531,10 +532,10 @@ def _evaluate(maps, *, options, preset, modes, queries, templates, subsample, se
             raise LSMError("the map has no ground-truth labels; an evaluation needs them", path=m.path, field="labels")
     ls = maps[0].label_set
     if isinstance(opts.queries, str):
-        if opts.queries != "mpcat40":
-            raise LSMError(f"unknown query set {opts.queries!r}; expected 'mpcat40' or a list of queries",
-                           field="queries")
-        qs = label_queries(ls, include_void=opts.include_void)
+        if opts.queries not in QUERY_SETS:
+            raise LSMError(f"unknown query set {opts.queries!r}; expected {' or '.join(QUERY_SETS)} or a list of "
+                           f"queries", field="queries")
+        qs = label_queries(ls, include_void=opts.queries.endswith("+void"))
     else:
         qs = tuple(opts.queries)
         if not qs:
@@ -829,8 +830,11 @@ def staged_output(out_dir: str | Path):
             for src in sorted(tmp.rglob("*")):
                 if src.is_dir():
                     (out / src.relative_to(tmp)).mkdir(parents=True, exist_ok=True)
+            umask = os.umask(0)
+            os.umask(umask)
             for src in sorted(tmp.rglob("*")):
                 if src.is_file():
+                    os.chmod(src, 0o666 & ~umask)  # temporary files are private; results are not
                     os.replace(src, out / src.relative_to(tmp))
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

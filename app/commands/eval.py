@@ -57,8 +57,8 @@ def register(sub) -> None:
     p.add_argument("--modes", type=_modes, default=None,
                    help="comma-separated query modes (default: segmentation,vlmaps,threshold)")
     p.add_argument("--queries", default=None,
-                   help="'mpcat40' (default: the 40 labels) or a file with one query per line, "
-                        "'text' or 'text: label, label'")
+                   help="'mpcat40' (default: the 40 labels), 'mpcat40+void' (42, as the reference preset) or a "
+                        "file with one query per line, 'text' or 'text: label, label'")
     p.add_argument("--templates", choices=["none", "openscene", "vlmaps"], default=None,
                    help="prompt template set (default: none; the reference preset uses vlmaps for vlmaps mode)")
     p.add_argument("--subsample", type=_subsample, default=False,
@@ -82,7 +82,7 @@ def run(args) -> int:
     from backend.io import find_maps, read_map
     from backend.labels import mpcat40
 
-    from app.report import write_report
+    from app.report import find_browser, write_report
 
     t0 = time.perf_counter()
     if args.jobs < 1:
@@ -92,9 +92,12 @@ def run(args) -> int:
         raise LSMError("expected a directory for the results", path=out, field="--out")
     paths = find_maps(args.maps)
     maps = [read_map(p, mmap=True) for p in paths]
-    queries = None
-    if args.queries is not None and args.queries != "mpcat40":
+    queries = args.queries
+    if queries is not None and queries not in ("mpcat40", "mpcat40+void"):
         queries = load_queries(args.queries, maps[0].label_set if maps else mpcat40())
+    if not args.no_figures and find_browser() is None:
+        raise LSMError("no Chromium found to render the PNG/SVG figures; install chromium, set BROWSER_PATH, "
+                       "or pass --no-figures", field="--out")
     with progress_bar("eval", enabled=False if args.quiet else None) as progress:
         sub = lambda f, msg: progress(0.9 * f, msg)
         res = evaluate(maps, preset=args.preset, modes=args.modes, queries=queries, templates=args.templates,
