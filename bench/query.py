@@ -6,6 +6,7 @@ Builds a 1M-voxel, 512-d float16 map and prints:
 - 40-label `segmentation` against a plain float32 GEMM of the same shape on the same data;
 - the peak memory of reading the map back from a .lsm.h5 file, as a multiple of the feature bytes.
 Targets: vlmaps ratio <= 1.5, segmentation ratio <= 1.3, read memory <= 1.2x.
+Timings are medians of interleaved repeats (the machine may be shared); the load average is printed.
 
 Run: .venv/bin/python bench/query.py [--n 1000000] [--dim 512]
 """
@@ -30,14 +31,25 @@ from backend.labels import mpcat40
 from backend.query import PostProcess, run_query, segment
 
 
-def timeit(fn, repeat=7):
-    fn()  # warm
-    ts = []
+def timeit(fns: dict, repeat=9) -> dict:
+    """Median seconds of each function, measured interleaved (A, B, C, A, B, C, ...) so that a
+    change of load on a shared machine hits all of them alike."""
+    for fn in fns.values():
+        fn()  # warm
+    ts = {k: [] for k in fns}
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), float(np.min(ts))
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: float(np.median(v)) for k, v in ts.items()}
+
+
+def load() -> str:
+    try:
+        return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "load average unknown"
 
 
 def read_peak(path: str) -> dict:
@@ -78,16 +90,20 @@ def main() -> None:
         np.savez(table, texts=np.array(names), vectors=rng.standard_normal((len(names), d)).astype(np.float32))
         enc = TableEncoder(table)
         m = LatentMap(idx, feats, 0.05, meta=MapMeta(encoder=enc.id, method="bench"))
+        from backend import latent_map
+
+        native = latent_map._native_for(m.features)
         print(f"map: N={n:,} D={d} float16 ({feats.nbytes / 2**30:.2f} GiB), torch threads "
-              f"{torch.get_num_threads()}, cores {os.cpu_count()}")
+              f"{torch.get_num_threads()}, cores {os.cpu_count()}, native kernels "
+              f"{'yes' if native is not None else 'no'}; {load()}")
 
         view = feats.view(np.float32)
         tv = torch.from_numpy(view)
-        t_np, _ = timeit(lambda: view.sum())
-        t_torch, _ = timeit(lambda: tv.sum())
-        t_read = min(t_np, t_torch)
         pp = PostProcess(where="none")
-        t_vl, _ = timeit(lambda: run_query(m, "sofa", enc, mode="vlmaps", postprocess_opts=pp))
+        t = timeit({"np": lambda: view.sum(), "torch": lambda: tv.sum(),
+                    "vlmaps": lambda: run_query(m, "sofa", enc, mode="vlmaps", postprocess_opts=pp)})
+        t_np, t_torch, t_vl = t["np"], t["torch"], t["vlmaps"]
+        t_read = min(t_np, t_torch)
         print(f"read once (sum of the bytes as float32): numpy {t_np * 1e3:.1f} ms, torch {t_torch * 1e3:.1f} ms "
               f"-> {feats.nbytes / t_read / 1e9:.2f} GB/s")
         print(f"vlmaps query (query + other, no post-processing): {t_vl * 1e3:.1f} ms; "
@@ -95,11 +111,12 @@ def main() -> None:
 
         f32 = torch.from_numpy(feats.astype(np.float32))
         lab = torch.from_numpy(np.ascontiguousarray(enc.encode(names[:40]).T))
-        t_gemm, _ = timeit(lambda: torch.matmul(f32, lab))
-        t_seg, _ = timeit(lambda: segment(m, enc))
+        t = timeit({"gemm": lambda: torch.matmul(f32, lab), "seg": lambda: segment(m, enc)}, repeat=7)
+        t_gemm, t_seg = t["gemm"], t["seg"]
         print(f"40-label segmentation: {t_seg * 1e3:.1f} ms; float32 GEMM ({n:,}x{d})@({d}x40) on the same data "
               f"{t_gemm * 1e3:.1f} ms; ratio {t_seg / t_gemm:.2f} (target <= 1.3)")
         del f32
+        print(load())
         if not a.no_memory:
             path = os.path.join(tmp, "bench.lsm.h5")
             write_map(m, path)
