@@ -262,6 +262,9 @@ def test_cli(tmp_path, capsys):
     assert main(["samples", "--out", str(out), "--methods", "clip-sim"]) == 2
     assert "unknown method" in capsys.readouterr().err
     assert main(["samples", "--out", str(out), "--cell-size", "-1"]) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["samples", "--out", str(out), "--cell-size", "abc"])
+    assert e.value.code == 2 and "not a number" in capsys.readouterr().err
 
 
 def test_readme_lists_every_parameter():

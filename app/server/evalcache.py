@@ -63,32 +63,54 @@ def _load(folder: Path) -> dict | None:
 
 
 def _compute(state: "AppState", out: Path, progress) -> dict:
-    from backend.evaluation import evaluate, staged_output, summary_dict, write_results
-    from backend.io import read_map
-
-    from app.report import write_report
+    """Run the evaluation in a child process (one thread, lower priority) and read its result."""
+    import os
+    import subprocess
+    import sys
 
     paths = [i.path for i in state.infos.values() if i.has_labels]
     if not paths:
         raise LSMError("no loaded map has ground-truth labels; distinctness needs them")
-    maps = []
-    for k, p in enumerate(paths):
-        progress(0.02 * k / len(paths), f"reading {Path(p).name}")
-        maps.append(read_map(p, mmap=True))
-
-    def tick(frac: float, msg: str):
-        if state.closing:
-            return False  # cancels the run (backend raises Cancelled)
-        progress(0.02 + 0.93 * frac, msg)
-        return True
-
-    res = evaluate(maps, encoder=state.encoder_id, force_encoder=state.force_encoder, jobs=1, progress=tick,
-                   **options(state))
-    tables = summary_dict(res)
-    progress(0.96, "writing the results")
-    with staged_output(out) as tmp:
-        write_results(res, tmp)
-        write_report(tables, tmp, simulated=res.simulated, images=False)
+    opts = options(state)
+    cmd = [sys.executable, "-m", "app.server.evalworker", "--out", str(out), "--options", json.dumps(opts, default=list)]
+    if state.encoder_id:
+        cmd += ["--encoder", state.encoder_id]
+    if state.force_encoder:
+        cmd.append("--force-encoder")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+           "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+    repo = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = str(repo) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    errlog = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen(cmd + paths, stdout=subprocess.PIPE, stderr=errlog, text=True, env=env, cwd=str(repo))
+    with state.lock:
+        state.eval_process = proc
+    error = None
+    try:
+        for line in proc.stdout:
+            line = line.rstrip("\n")
+            if line.startswith("PROGRESS "):
+                _, frac, *msg = line.split(" ", 2)
+                try:
+                    progress(float(frac), msg[0] if msg else "")
+                except ValueError:
+                    pass
+            elif line.startswith("ERROR "):
+                error = line[6:]
+        rc = proc.wait()
+    finally:
+        with state.lock:
+            state.eval_process = None
+    if state.closing:
+        raise LSMError("evaluation stopped (the server is shutting down)")
+    errlog.seek(0)
+    tail = errlog.read().strip().splitlines()[-1:]
+    errlog.close()
+    if rc != 0 or error:
+        raise LSMError(error or f"the evaluation process failed (exit code {rc}){': ' + tail[0] if tail else ''}")
+    tables = _load(out)
+    if tables is None:
+        raise LSMError("the evaluation finished but wrote no summary.json", path=out)
     return tables
 
 
