@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
 from app.progress import progress_bar
-from backend.errors import LSMError
 from backend.samples import METHODS, generate_samples
 
 
 def _cell(text: str) -> float:
     try:
-        v = float(text)
+        return float(text)
     except ValueError:
-        raise LSMError(f"--cell-size {text!r} is not a number; expected metres, e.g. 0.05", field="cell_size") from None
-    return v
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; expected metres, e.g. 0.05") from None
 
 
 def register(sub) -> None:

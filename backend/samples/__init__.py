@@ -80,7 +80,8 @@ def simulate(house: House, method: str, cell_size: float, seed: int = 0, encoder
         "seed": int(seed),
         "house": house.summary(),
         "objects": house.object_table(),
-        "voxels_dropped": vox.n_dropped,
+        "voxels_hidden": vox.n_hidden,
+        "voxels_fragments_dropped": vox.n_fragments,
         "simulation": info,
         "params": p.to_dict(),
     }

@@ -27,13 +27,16 @@ the real text encoder) the stored feature is
 
 Weights stored with the map: the sum of the observation confidences, n_i * mean_alpha_i.
 All arithmetic is float32 (numpy/torch GEMMs), chunked over voxels; the result is cast to float16.
+Torch runs with one intra-op thread here (:func:`one_torch_thread`): the results then do not depend
+on the process's thread setting (byte-identical maps anywhere), and shared cores are not stalled.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import scipy.sparse as sp
@@ -57,6 +60,21 @@ Progress = Callable[[float, str], object] | None
 __all__ = ["SimParams", "METHODS", "caption_embeddings", "simulate_features", "mixing_weights"]
 
 
+_THREADS_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch with a single intra-op thread inside the block (the previous count is restored)."""
+    with _THREADS_LOCK:
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(old)
+
+
 def caption_embeddings(encoder) -> dict[str, np.ndarray]:
     """Unit embeddings of the whole caption vocabulary, encoded once in one fixed batch.
 
@@ -66,13 +84,15 @@ def caption_embeddings(encoder) -> dict[str, np.ndarray]:
     with _EMB_LOCK:
         if encoder.id not in _EMB:
             caps = all_captions()
-            v = np.asarray(encoder.encode(caps), np.float32)
+            with one_torch_thread():
+                v = np.asarray(encoder.encode(caps), np.float32)
             if v.shape != (len(caps), encoder.dim):
                 raise LSMError(f"encoder {encoder.id!r} returned {v.shape}, expected ({len(caps)}, {encoder.dim})",
                                field="encoder")
             v /= np.linalg.norm(v, axis=1, keepdims=True)
             _EMB[encoder.id] = dict(zip(caps, v))
-            t = torch.linalg.svd(torch.from_numpy(v), full_matrices=False)
+            with one_torch_thread():
+                t = torch.linalg.svd(torch.from_numpy(v), full_matrices=False)
             _SVD[encoder.id] = (t.S.numpy().astype(np.float64), t.Vh.numpy())
         return _EMB[encoder.id]
 
@@ -140,6 +160,11 @@ def _field(pos: torch.Tensor, omega: np.ndarray, phase: np.ndarray) -> torch.Ten
 def simulate_features(house: House, vox: Voxels, method: str, encoder, *, seed: int = 0,
                       params: SimParams | None = None, progress: Progress = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Features (N, D) float16 and weights (N,) float32 of ``method`` for a voxelised house."""
+    with one_torch_thread():
+        return _simulate_features(house, vox, method, encoder, seed, params, progress)
+
+
+def _simulate_features(house, vox, method, encoder, seed, params, progress):
     if method not in METHODS:
         raise LSMError(f"unknown simulated method {method!r}; expected one of {', '.join(METHODS)}", field="method")
     p = params or SimParams()

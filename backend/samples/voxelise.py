@@ -46,7 +46,8 @@ class Voxels:
     area: np.ndarray  # (N,) float32 surface area (m2) of all objects inside the voxel
     comp: sp.csr_matrix  # (N, n_objects) float32 area of each object inside each voxel
     rgb: np.ndarray  # (N, 3) uint8
-    n_dropped: int  # voxels dropped to keep instances connected
+    n_hidden: int  # voxels dropped as invisible (no neighbour in reachable air)
+    n_fragments: int  # voxels dropped to keep every instance connected
 
     @property
     def n(self) -> int:
@@ -105,9 +106,9 @@ def voxelise(house: House, cell_size: float, *, params: SimParams | None = None,
     base_rgb = crgb[first] / a[first][:, None]
     idx3 = np.stack(np.unravel_index(ukey, tuple(dims)), 1).astype(np.int32)
 
-    keep = _visible(idx3, house, origin, cs) if p.visible_only else np.ones(len(owner), bool)
-    keep &= _connected_owners(idx3, owner, n_obj, keep)
-    n_dropped = int((~keep).sum())
+    visible = _visible(idx3, house, origin, cs) if p.visible_only else np.ones(len(owner), bool)
+    keep = _connected_owners(idx3, owner, n_obj, visible)
+    n_hidden, n_fragments = int((~visible).sum()), int((visible & ~keep).sum())
     newrow = np.cumsum(keep) - 1
     sel = keep[prow]
     comp = sp.csr_matrix((a[sel].astype(np.float32), (newrow[prow[sel]], po[sel])), shape=(int(keep.sum()), n_obj))
@@ -118,7 +119,7 @@ def voxelise(house: House, cell_size: float, *, params: SimParams | None = None,
     pos = origin + (idx3 + 0.5) * cs
     rng = np.random.default_rng([int(house.seed), int(seed), int(round(cs * 1e6)), 7])
     rgb = texture(base_rgb, pos, owner, house, rng, p.rgb_noise)
-    out = Voxels(cs, origin, idx3, owner.astype(np.int32), area, comp, rgb, n_dropped)
+    out = Voxels(cs, origin, idx3, owner.astype(np.int32), area, comp, rgb, n_hidden, n_fragments)
     house.cache[key] = out
     return out
 
