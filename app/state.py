@@ -327,18 +327,28 @@ class AppState:
         self.eval_job: Job | None = None
         self.eval_result: dict | None = None
         self._eval_figs = None
+        self.eval_process = None  # the child process of a background eval run
         self.closing = False
 
         if viewer is not None:
-            viewer.on_click(self._on_click)
-            viewer.on_rect_select(self._on_rect)
-            viewer.on_camera(self._on_camera)
+            self.attach_viewer(viewer)
+
+    def attach_viewer(self, viewer: "vw.Viewer") -> None:
+        """Use ``viewer`` for the 3D view: its clicks, box selections and cameras come here."""
+        self.viewer = viewer
+        viewer.on_click(self._on_click)
+        viewer.on_rect_select(self._on_rect)
+        viewer.on_camera(self._on_camera)
 
     # ------------------------------------------------------------------ start-up
-    def start_background(self) -> None:
-        """Load the encoders the maps need and the first map, without blocking start-up."""
+    def start_encoders(self) -> None:
+        """Start loading (in background threads) every text encoder the maps need."""
         for enc_id in sorted({self.encoder_id or i.encoder for i in self.infos.values()}):
             self._start_encoder(enc_id)
+
+    def start_background(self) -> None:
+        """Load the encoders the maps need and the first map, without blocking start-up."""
+        self.start_encoders()
         threading.Thread(target=self._warm_first, daemon=True, name="lsm-warm").start()
 
     def _warm_first(self) -> None:
@@ -1014,6 +1024,13 @@ class AppState:
 
     def close(self) -> None:
         self.closing = True
+        proc = self.eval_process
+        if proc is not None and proc.poll() is None:
+            proc.terminate()  # our own child: the background eval run
+            try:
+                proc.wait(timeout=5)
+            except Exception:  # noqa: BLE001
+                proc.kill()
         if self.viewer is not None:
             self.viewer.stop()
 

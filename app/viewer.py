@@ -592,7 +592,7 @@ class Viewer:
         direction = np.array([-0.25, -0.8, 0.85])
         direction /= np.linalg.norm(direction)
         radius = float(np.linalg.norm(ext)) / 2.0
-        dist = 1.1 * radius / np.sin(min(np.arctan(tv), np.arctan(th)))
+        dist = 1.0 * radius / np.sin(min(np.arctan(tv), np.arctan(th)))
         pos = c + direction * dist
         return {"position": tuple(pos), "look_at": tuple(c), "up": (0.0, 0.0, 1.0)}
 

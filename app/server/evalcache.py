@@ -187,7 +187,9 @@ def figures(state: "AppState", tables: dict) -> dict[str, Any]:
         sel = (cols["method"] == group[0]) & (cols["encoder"] == group[1])
         if sel.any():
             g = {k: v[sel] for k, v in cols.items()}
-            out["w2"] = _jsonable(F.w2_histograms(g, simulated=False))
+            w2 = _jsonable(F.w2_histograms(g, simulated=False))
+            w2["layout"].pop("annotations", None)  # subplot title: the panel header names the group
+            out["w2"] = w2
             out["box"] = _jsonable(F.label_boxplots(g, tables.get("inter_summary") or [], method=group[0],
                                                     encoder=group[1], simulated=False))
     msg = (f"no inter-map pairs for {group[0]} ({group[1]}): W2 needs two or more maps of the same method "

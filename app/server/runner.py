@@ -49,13 +49,11 @@ class Dashboard:
         if port and not port_free(host, port):
             raise LSMError(f"port {port} on {host} is already in use; pass --port with a free port", field="--port")
         self.host, self.port = host, (port or free_port(host))
+        self.state = AppState(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
+                              export_dir=export_dir, eval_options=eval_options)
+        self.state.start_encoders()  # the slowest part of start-up: begin at once, in the background
         self.viewer = Viewer(host="127.0.0.1", port=viewer_port)
-        try:
-            self.state = AppState(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
-                                  export_dir=export_dir, viewer=self.viewer, eval_options=eval_options)
-        except BaseException:
-            self.viewer.stop()
-            raise
+        self.state.attach_viewer(self.viewer)
         self.app = create_app(self.state)
         config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
                                 ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on")
