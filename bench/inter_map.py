@@ -30,6 +30,7 @@ import scipy.linalg as sl
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from backend.metrics import all_pairs_w2, fit_gaussian  # noqa: E402
+from backend.metrics.distinctness import torch_threads  # noqa: E402
 
 
 def make_sizes(rng, n_sets: int, median: float = 300, sigma: float = 1.4, lo: int = 10, hi: int = 20000):
@@ -44,6 +45,16 @@ def make_set(seed: int, k: int, label: int, n: int, D: int, label_means: np.ndar
     return (mu + r.standard_normal((n, D)) * scale).astype(np.float32)
 
 
+def _one_blas_thread():
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn (test extra)
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1)
+
+
 def naive_w2(X1: np.ndarray, X2: np.ndarray) -> tuple[float, float]:
     """Squared W2 by the textbook formula with scipy.linalg.sqrtm; returns (value, seconds of the
     per-pair part, i.e. excluding the covariance estimates)."""
@@ -52,8 +63,9 @@ def naive_w2(X1: np.ndarray, X2: np.ndarray) -> tuple[float, float]:
     m1, m2 = X1.mean(0), X2.mean(0)
     P1, P2 = np.cov(X1.T), np.cov(X2.T)
     t = time.perf_counter()
-    S = sl.sqrtm(P2)
-    T = sl.sqrtm(S @ P1 @ S)
+    with _one_blas_thread():  # its fastest setting on these shared cores (several threads: ~8x slower)
+        S = sl.sqrtm(P2)
+        T = sl.sqrtm(S @ P1 @ S)
     v = float(np.sum((m1 - m2) ** 2) + np.trace(P1) + np.trace(P2) - 2 * np.trace(T).real)
     return v, time.perf_counter() - t
 
@@ -67,6 +79,37 @@ def identity_w2(X1: np.ndarray, X2: np.ndarray) -> float:
     n1, n2 = len(A), len(B)
     nuc = np.linalg.svd(A @ B.T, compute_uv=False).sum() / np.sqrt((n1 - 1) * (n2 - 1))
     return float(np.sum((m1 - m2) ** 2) + (A * A).sum() / (n1 - 1) + (B * B).sum() / (n2 - 1) - 2 * nuc)
+
+
+def machine_floor(ranks: np.ndarray, I: np.ndarray, J: np.ndarray, D: int) -> tuple[float, float, float]:
+    """Time this machine needs, at its measured float64 GEMM rate and eigvalsh speed, for the work
+    every exact method of this kind must do per pair: the cross product F_i^T F_j (2 r_i r_j D flops),
+    the smaller Gram matrix (2 r_min^2 r_max) and its eigenvalues (r_min x r_min). One thread."""
+    import torch
+
+    torch.set_num_threads(1)
+    A = torch.randn(1024, 1024, dtype=torch.float64)
+    A @ A
+    t = time.perf_counter()
+    for _ in range(4):
+        A @ A
+    rate = 4 * 2 * 1024 ** 3 / (time.perf_counter() - t)
+    sizes = np.array([8, 16, 32, 64, 128, 256, 384, 512])
+    times = []
+    for r in sizes:
+        X = torch.randn(r, r, dtype=torch.float64)
+        G = X @ X.T
+        torch.linalg.eigvalsh(G)
+        k = max(3, int(2000 / r))
+        t = time.perf_counter()
+        for _ in range(k):
+            torch.linalg.eigvalsh(G)
+        times.append((time.perf_counter() - t) / k)
+    ri, rj = ranks[I].astype(np.float64), ranks[J].astype(np.float64)
+    rmin, rmax = np.minimum(ri, rj), np.maximum(ri, rj)
+    flops = float(np.sum(2 * ri * rj * D + 2 * rmin ** 2 * rmax))
+    eig = float(np.sum(np.exp(np.interp(np.log(np.maximum(rmin, 8)), np.log(sizes), np.log(times)))))
+    return flops / rate + eig, rate, eig
 
 
 def main() -> int:
@@ -95,7 +138,8 @@ def main() -> int:
     for k in range(n_sets):
         X = make_set(args.seed, k, labels[k], sizes[k], D, label_means)
         t = time.perf_counter()
-        fits.append(fit_gaussian(X))
+        with torch_threads(1):  # as backend.evaluation runs it
+            fits.append(fit_gaussian(X))
         t_fit += time.perf_counter() - t
     t = time.perf_counter()
     I, J, W = all_pairs_w2(fits, groups, jobs=args.jobs)
@@ -103,6 +147,10 @@ def main() -> int:
     assert len(W) == n_pairs
     total = t_fit + t_pairs
     print(f"full run: {total:.1f} s (fits {t_fit:.1f} s + pairs {t_pairs:.1f} s) = {total / n_pairs * 1e3:.3f} ms per pair")
+    ranks = np.array([f.rank for f in fits])
+    floor, rate, eig = machine_floor(ranks, I, J, D)
+    print(f"machine floor for the pairs (one thread, measured now: float64 GEMM {rate / 1e9:.0f} GFLOP/s, "
+          f"eigenvalues {eig:.0f} s of it): {floor:.1f} s; pairs took {t_pairs / floor:.2f}x that with {args.jobs} jobs")
 
     # ---- naive sqrtm on a sample of pairs
     big = sizes > D

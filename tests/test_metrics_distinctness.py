@@ -13,6 +13,17 @@ from backend.errors import LSMError
 from backend.metrics import (all_pairs_w2, count_above_one, dispersion, fit_from_covariance, fit_gaussian, gaussian_w2,
                              intra_map, label_kruskal, sample_size, separation, subsample_labels, w2_fitted, w2_samples)
 
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    """scipy's OpenBLAS with several threads crawls on shared cores (sqrtm 8x slower)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        yield
+
+
 # ============================================================================================ subsampling
 
 

@@ -284,15 +284,14 @@ def _nuclear(C: torch.Tensor, w2_rest: float) -> float:
     if a == 0 or b == 0:
         return 0.0
     G = C @ C.T if a <= b else C.T @ C
-    mu = torch.linalg.eigvalsh(G)
+    mu = torch.linalg.eigvalsh(G).numpy()
     mmax = float(mu[-1])
     if mmax <= 0:
         return 0.0
-    mu = mu.clamp_min(0)
-    nuc = float(mu.sqrt().sum())
+    sq = np.sqrt(np.maximum(mu, 0.0))
+    nuc = float(sq.sum())
     delta = (8 + math.sqrt(a + b)) * EPS * mmax
-    sq = mu.sqrt()
-    err = float(torch.minimum(torch.full_like(sq, math.sqrt(delta)), delta / (2 * sq.clamp_min(1e-300))).sum())
+    err = float(np.minimum(math.sqrt(delta), delta / (2 * np.maximum(sq, 1e-300))).sum())
     w2 = w2_rest - 2 * nuc
     if 2 * err > 1e-10 * max(abs(w2), EPS * abs(w2_rest)):
         nuc = float(torch.linalg.svdvals(C).sum())
