@@ -49,6 +49,21 @@ def _groups(rows: Sequence[Mapping]) -> list[tuple[str, str]]:
     return list(dict.fromkeys((str(r["method"]), str(r["encoder"])) for r in rows))
 
 
+def _log_ticks(lo: float, hi: float) -> tuple[list[float], list[str]]:
+    """1-2-5 ticks covering [lo, hi] (> 0) for a log axis, with plain labels."""
+    if not (lo > 0 and hi > 0):
+        return [], []
+    vals = []
+    for e in range(int(math.floor(math.log10(lo))) - 1, int(math.ceil(math.log10(hi))) + 2):
+        for m in (1, 2, 5):
+            v = m * 10.0 ** e
+            if lo / 1.5 <= v <= hi * 1.5:
+                vals.append(v)
+    if len(vals) > 12:  # wide ranges: decades only
+        vals = [v for v in vals if f"{v:.0e}".startswith("1")]
+    return vals, [f"{v:g}" for v in vals]
+
+
 def _fmt(v, digits=3) -> str:
     v = _f(v)
     return "n/a" if math.isnan(v) else f"{v:.{digits}f}"
@@ -191,8 +206,9 @@ def w2_histograms(pairs, *, simulated: bool = False, bins: int = 60, log_x: bool
                                      width=2), name=f"median ({label})", legendgroup=f"median {label}",
                                      showlegend=gi == 0,
                                      hovertemplate=f"median {label}: {med:.4g}<extra></extra>"), row=gi + 1, col=1)
+        tv, tt = _log_ticks(float(pos.min()), float(pos.max())) if log_x else (None, None)
         fig.update_xaxes(type="log" if log_x else "linear", title_text="squared W2 distance", row=gi + 1, col=1,
-                         dtick="D2" if log_x else None)
+                         tickvals=tv, ticktext=tt)
         fig.update_yaxes(title_text="fraction of pairs", row=gi + 1, col=1)
     fig.update_layout(barmode="overlay", bargap=0, legend=dict(orientation="h", y=-0.12))
     return _layout(fig, "Inter-map distinctness: W2 between label Gaussians of different maps", simulated,
@@ -256,7 +272,9 @@ def label_boxplots(pairs, inter_summary: Sequence[Mapping], *, method: str | Non
         fig.add_trace(go.Scatter(x=least, y=[ymax * 2.2] * len(least), mode="markers",
                                  name=f"{k} least frequent labels",
                                  marker=dict(symbol="triangle-down", size=10, color="#b91c1c")))
-    fig.update_layout(boxmode="group", yaxis=dict(type="log", title="squared W2 distance", dtick="D2"),
+    lo = float(w[w > 0].min()) if np.any(w > 0) else 1.0
+    tv, tt = _log_ticks(lo, ymax)
+    fig.update_layout(boxmode="group", yaxis=dict(type="log", title="squared W2 distance", tickvals=tv, ticktext=tt),
                       xaxis=dict(title="label (sorted by Kruskal-Wallis H, most separable first)",
                                  categoryorder="array", categoryarray=labels, tickangle=-60,
                                  tickvals=labels, ticktext=[f"{lab.replace('_', ' ')}" for lab in labels]),
