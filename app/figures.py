@@ -36,7 +36,8 @@ def _layout(fig: go.Figure, title: str, simulated: bool, **kw) -> go.Figure:
     text = title
     if simulated:
         text += f"<br><span style='font-size:11px;color:#b45309'>{SIM_NOTE}</span>"
-    fig.update_layout(title=dict(text=text, x=0.01, xanchor="left"), template="plotly_white", font=FONT,
+    fig.update_layout(title=dict(text=text, x=0.01, xanchor="left"), meta={"title": title}, template="plotly_white",
+                      font=FONT,
                       margin=dict(l=70, r=30, t=95 if simulated else 70, b=60), **kw)
     return fig
 

@@ -170,7 +170,8 @@ def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bo
         cap = CAPTIONS.get(name, CAPTIONS["w2_labels"] if name.startswith("w2_labels") else "")
         div = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"fig_{name}",
                           config={"displaylogo": False, "responsive": True})
-        parts.append(f"<section id='{name}'><h2>{html.escape(fig.layout.title.text or name)}{tag}</h2>"
+        meta = fig.layout.meta if isinstance(fig.layout.meta, dict) else {}
+        parts.append(f"<section id='{name}'><h2>{html.escape(meta.get('title') or name)}{tag}</h2>"
                      f"<p class='cap'>{html.escape(cap)} Files: <code>figures/{name}.png</code>, "
                      f"<code>figures/{name}.svg</code>.</p>{div}</section>")
     skipped = tables.get("skipped") or []
