@@ -354,6 +354,12 @@ class AppState:
     def _warm_first(self) -> None:
         try:
             self.show(self.main_id, None)
+            # one throw-away query so the user's first one does not pay for first-call set-up
+            m = self.get_map(self.main_id)
+            enc = self.encoder_for(m)
+            ls = m.label_set
+            embed_texts(enc, [ls.names[i] for i in ls.query_ids] + ["other", *DEFAULT_RELEVANCY_NEGATIVES], "none")
+            self._query(m, "wall", enc, QueryParams(text="wall"))
         except Exception as e:  # noqa: BLE001 - reported via /api/status
             self.load_errors.append(f"{self.main_id}: {e}")
 
@@ -510,7 +516,7 @@ class AppState:
         for map_id, m in shown:
             ts = time.perf_counter()
             enc = self.encoder_for(m)
-            res = run_query(m, q.text, enc, **q.kwargs(self.force_encoder))
+            res = self._query(m, q.text, enc, q)
             slot = SlotState(map_id, res)
             slot.tq = embed_texts(enc, [res.text], q.templates)[0]
             if q.mode == "threshold":
@@ -530,6 +536,22 @@ class AppState:
         out["legend"] = legend
         out["timing_ms"] = {"total": (t_sent - t0) * 1e3, **{f"{s.map_id}": s.timing for s in new_slots}}
         return out
+
+    def _query(self, m: LatentMap, text: str, enc, q: QueryParams):
+        """``run_query`` with the 3D post-processing done by ``backend.evaluation.postprocess_fast``
+        (the same voxels as ``backend.query.postprocess``, computed on the mask's bounding box)."""
+        kw = q.kwargs(self.force_encoder)
+        pp = kw["postprocess_opts"]
+        if q.mode != "vlmaps" or pp.where != "3d":
+            return run_query(m, text, enc, **kw)
+        from dataclasses import replace as dc_replace
+
+        from backend.evaluation import postprocess_fast
+
+        res = run_query(m, text, enc, **{**kw, "postprocess_opts": dc_replace(pp, where="none")})
+        res.mask = postprocess_fast(m, res.raw_mask, pp)
+        res.options["postprocess"] = pp.__dict__.copy()
+        return res
 
     def _ground_truth(self, slot: SlotState, m: LatentMap, q: QueryParams, text: str) -> None:
         gt: list[Any] | None = None
@@ -957,7 +979,6 @@ class AppState:
             from backend.query import segment
             pred = segment(m, enc, templates=q.templates, force_encoder=True)
         rows = []
-        kw = q.kwargs(True)
         for k, (lab, name) in enumerate(zip(present, names)):
             truth = (m.labels == lab) & evaluated
             if q.mode == "threshold":
@@ -965,7 +986,7 @@ class AppState:
             elif q.mode == "segmentation":
                 mask = pred == lab
             else:
-                mask = run_query(m, name, enc, **kw).mask
+                mask = self._query(m, name, enc, q).mask
             c = stats.confusion(mask, truth, evaluated)
             tf = stats.threshold_free(cos[:, k], truth, evaluated)
             rows.append({"label": name, "label_id": lab, "color": ls.colors[lab], "n_true": int(truth.sum()),

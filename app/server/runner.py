@@ -79,6 +79,14 @@ class Dashboard:
             time.sleep(0.02)
         return self
 
+    def wait(self) -> None:
+        """Block until the server started with :meth:`start` stops (Ctrl-C stops it)."""
+        try:
+            while self._thread is not None and self._thread.is_alive():
+                self._thread.join(0.5)
+        except KeyboardInterrupt:
+            pass
+
     def serve(self) -> None:
         """Run until Ctrl-C, then stop uvicorn and viser and free both ports."""
         self.state.start_background()
