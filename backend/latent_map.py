@@ -429,10 +429,12 @@ def _chunks32(features: np.ndarray):
 def _dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
     """features (N, D) float16/float32 @ v (D,) or (D, K) float32 -> float32 (N,) or (N, K).
 
-    Row blocks spread over the workers. With the native kernels (K <= NATIVE_MAX_K), each row is
-    read once, converted in registers and multiplied with float32 accumulation; otherwise float16
-    blocks are converted into the worker's L2-sized float32 buffer and multiplied there by MKL
-    (single-threaded in each worker), and float32 blocks are multiplied where they are.
+    Row blocks spread over the workers. With the native kernels, each row is read once and
+    converted in registers (K <= NATIVE_MAX_K: row-wise dot products), or converted into an
+    L2-sized buffer and multiplied by a register-blocked GEMM (larger K, AVX-512), all with float32
+    accumulation. Otherwise float16 blocks are converted into the worker's L2-sized float32 buffer
+    and multiplied there by MKL (single-threaded in each worker), and float32 blocks are
+    multiplied where they are.
     """
     n, d = features.shape
     v = np.ascontiguousarray(v, dtype=np.float32)  # the kernels take its address
@@ -440,7 +442,11 @@ def _dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
     if out.size == 0:
         return out
     k = 1 if v.ndim == 1 else v.shape[1]
-    nat = _native_for(features) if k <= NATIVE_MAX_K else None
+    nat = _native_for(features)
+    if nat is not None and k > NATIVE_MAX_K:
+        if nat.mm16 is not None:
+            return _native_gemm(nat, features, v)
+        nat = None
     if nat is not None:
         a, lda = features.ctypes.data, features.strides[0] // features.itemsize
         po = out.ctypes.data
@@ -508,9 +514,10 @@ def _norms(features: np.ndarray) -> np.ndarray:
 # costs a second pass over every block: ~2x the time of reading the matrix once. These few loops
 # convert each row in registers while it streams in (with software prefetch: the hardware
 # prefetcher alone leaves a row-wise dot product ~1.5x slower than a plain read). They are
-# compiled once per machine with the system C compiler (well under a second) into a cache
-# directory and loaded with ctypes, which releases the GIL during a call. Without a compiler, on
-# other CPUs, or with LSM_NATIVE_DOT=0, everything goes through torch as above.
+# compiled on first use with the system C compiler (~0.5 s of compiler time, a few seconds on a
+# busy machine) into $LSM_CACHE_DIR or ~/.cache/lsm-inspector, reused from there by later processes,
+# and called through ctypes, which releases the GIL during a call. Without a compiler, on other
+# CPUs, or with LSM_NATIVE_DOT=0, everything goes through torch as above (same results to ~1e-7).
 
 # Maps smaller than this many values are multiplied by torch (fast enough; no compile for them).
 NATIVE_MIN_VALUES = 1 << 20
@@ -664,6 +671,98 @@ $T void lsm_mk32_$S(const float *A, int64_t lda, const float *wt, float *y, int6
     }
 }
 """
+# K > NATIVE_MAX_K on AVX-512: a register-blocked GEMM (MR rows x up to 64 columns of accumulators,
+# W in KC-row slices that stay in L1), on float16 rows converted into an L2-sized buffer first.
+# ~1.2x faster than conversion + MKL for K = 40 (MKL packs every block again before multiplying).
+_NATIVE_GEMM = r"""
+#include <string.h>
+#define KC 256
+#define MRS 8 /* rows per micro-panel for up to 48 columns; 6 for 64 (24 accumulators of 32 registers) */
+
+#define MICRO(NV, M)                                                                                \
+T512 static void micro_##NV(const float *a, int64_t lda, const float *wp, int64_t ldw, int64_t kc,     \
+                            float *y, int64_t ldy, int64_t rows, int64_t cols, int acc_in) {          \
+    __m512 acc[M][NV];                                                                              \
+    for (int r = 0; r < M; r++) for (int v = 0; v < NV; v++) {                                     \
+        int64_t left = cols - 16 * v;                                                               \
+        __mmask16 mk = left >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << left) - 1);              \
+        acc[r][v] = (acc_in && r < rows) ? _mm512_maskz_loadu_ps(mk, y + r * ldy + 16 * v) : _mm512_setzero_ps(); \
+    }                                                                                               \
+    for (int64_t j = 0; j < kc; j++) {                                                              \
+        __m512 w[NV];                                                                               \
+        for (int v = 0; v < NV; v++) w[v] = _mm512_loadu_ps(wp + j * ldw + 16 * v);                 \
+        for (int r = 0; r < M; r++) {                                                               \
+            __m512 b = _mm512_set1_ps(a[r * lda + j]);                                              \
+            for (int v = 0; v < NV; v++) acc[r][v] = _mm512_fmadd_ps(b, w[v], acc[r][v]);          \
+        }                                                                                           \
+    }                                                                                               \
+    for (int r = 0; r < rows; r++)                                                                  \
+        for (int v = 0; v < NV; v++) {                                                              \
+            int64_t left = cols - 16 * v;                                                           \
+            if (left >= 16) _mm512_storeu_ps(y + r * ldy + 16 * v, acc[r][v]);                      \
+            else if (left > 0) _mm512_mask_storeu_ps(y + r * ldy + 16 * v, (__mmask16)((1u << left) - 1), acc[r][v]); \
+        }                                                                                           \
+}
+MICRO(1, MRS) MICRO(2, MRS) MICRO(3, MRS) MICRO(4, 6)
+
+/* y (rows, k) = a (rows, d; stride lda) @ W, wp = W zero-padded to (d, kp); pad: MRS * KC floats */
+T512 static void panel_512(const float *a, int64_t lda, const float *wp, int64_t kp, int64_t d, float *y, int64_t k,
+                           int64_t rows, float *pad) {
+    for (int64_t c = 0; c < k; c += 64) {
+        int64_t cols = k - c < 64 ? k - c : 64;
+        int nv = (int)((cols + 15) / 16);
+        int64_t mr = nv == 4 ? 6 : MRS;
+        for (int64_t j0 = 0; j0 < d; j0 += KC) {
+            int64_t kc = d - j0 < KC ? d - j0 : KC;
+            const float *wc = wp + j0 * kp + c;
+            for (int64_t i = 0; i < rows; i += mr) {
+                int64_t m = rows - i < mr ? rows - i : mr;
+                const float *ai = a + i * lda + j0;
+                int64_t la = lda;
+                if (m < mr) { /* the last rows, zero-padded to a full micro-panel */
+                    memset(pad, 0, sizeof(float) * mr * kc);
+                    for (int64_t r = 0; r < m; r++) memcpy(pad + r * kc, ai + r * lda, sizeof(float) * kc);
+                    ai = pad; la = kc;
+                }
+                float *yc = y + i * k + c;
+                switch (nv) {
+                    case 1: micro_1(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
+                    case 2: micro_2(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
+                    case 3: micro_3(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
+                    default: micro_4(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
+                }
+            }
+        }
+    }
+}
+T512 void lsm_mm16_512(const uint16_t *A, int64_t lda, const float *wp, int64_t kp, float *y, int64_t r0, int64_t r1,
+                       int64_t d, int64_t k, float *buf, int64_t rb, float *pad) {
+    for (int64_t s = r0; s < r1; s += rb) {
+        int64_t rows = r1 - s < rb ? r1 - s : rb;
+        for (int64_t i = 0; i < rows; i++) {
+            const uint16_t *a = A + (s + i) * lda;
+            float *o = buf + i * d;
+            int64_t j = 0;
+            for (; j + 32 <= d; j += 32) {
+                _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
+                _mm512_storeu_ps(o + j, ldh_512(a + j));
+                _mm512_storeu_ps(o + j + 16, ldh_512(a + j + 16));
+            }
+            for (; j < d; j++) o[j] = h2f_512(a[j]);
+        }
+        panel_512(buf, d, wp, kp, d, y + s * k, k, rows, pad);
+    }
+}
+T512 void lsm_mm32_512(const float *A, int64_t lda, const float *wp, int64_t kp, float *y, int64_t r0, int64_t r1,
+                       int64_t d, int64_t k, float *buf, int64_t rb, float *pad) {
+    (void)buf; (void)rb;
+    panel_512(A + r0 * lda, lda, wp, kp, d, y + r0 * k, k, r1 - r0, pad);
+}
+"""
+# Rows of float16 converted at a time for the GEMM kernel (about 384 KB of float32: L2-resident).
+NATIVE_GEMM_BUF_BYTES = 384 << 10
+_NATIVE_GEMM_KC, _NATIVE_GEMM_MR = 256, 8
+
 _NATIVE_ISAS = {2: dict(S="512", T="T512", V="__m512", W="16"), 1: dict(S="256", T="T256", V="__m256", W="8")}
 
 _NATIVE: Any = None  # None: not tried yet; False: unavailable; else the kernels
@@ -673,7 +772,8 @@ _NATIVE_LOCK = threading.Lock()
 def _native_source() -> str:
     from string import Template
 
-    return _NATIVE_SRC + "".join(Template(_NATIVE_BODY).substitute(isa) for isa in _NATIVE_ISAS.values())
+    return (_NATIVE_SRC + "".join(Template(_NATIVE_BODY).substitute(isa) for isa in _NATIVE_ISAS.values())
+            + _NATIVE_GEMM)
 
 
 def _native_cache_dir() -> Path:
@@ -698,7 +798,7 @@ def _native_build() -> Path | None:
     if not cc[0]:
         return None
     src = _native_source()
-    flags = ["-O2", "-shared", "-fPIC"]
+    flags = ["-O3", "-shared", "-fPIC"]  # -O3: the GEMM micro-kernel needs its loops unrolled into registers
     key = hashlib.sha256("\0".join([src, *cc, *flags, platform.platform()]).encode()).hexdigest()[:16]
     for attempt in ("cache", "private"):
         try:
@@ -732,6 +832,9 @@ class _Kernels:
         sig = {"mv16": [p, i, p, p, i, i, i], "mv32": [p, i, p, p, i, i, i],
                "ss16": [p, i, p, i, i, i], "ss32": [p, i, p, i, i, i],
                "mk16": [p, i, p, p, i, i, i, i, p], "mk32": [p, i, p, p, i, i, i, i, p]}
+        if suffix == "512":  # the GEMM kernel exists for AVX-512 only
+            sig["mm16"] = sig["mm32"] = [p, i, p, i, p, i, i, i, i, p, i, p]
+        self.mm16 = self.mm32 = None
         for name, args in sig.items():
             f = getattr(lib, f"lsm_{name}_{suffix}")
             f.argtypes, f.restype = args, None
@@ -805,7 +908,35 @@ def _native_selftest(ker: _Kernels) -> bool:
         (ker.ss16 if dt == np.float16 else ker.ss32)(f.ctypes.data, 45, out.ctypes.data, 0, 37, 45)
         if not np.allclose(out, (ref ** 2).sum(1), rtol=1e-5, atol=1e-4):
             return False
+        if ker.mm16 is not None:
+            g = (rng.standard_normal((37, 300)) * 3).astype(dt)  # 300: several KC slices
+            for k in (20, 70):  # a masked column vector; two column panels
+                v = rng.standard_normal((300, k)).astype(np.float32)
+                if not np.allclose(_native_gemm(ker, g, v, rows=16), g.astype(np.float64) @ v, rtol=1e-5, atol=1e-3):
+                    return False
     return True
+
+
+def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int | None = None) -> np.ndarray:
+    """features @ v (D, K) with the AVX-512 GEMM kernel, row blocks over the workers."""
+    n, d = features.shape
+    k = v.shape[1]
+    kp = -(-k // 16) * 16
+    wp = np.zeros((d, kp), np.float32)
+    wp[:, :k] = v
+    out = np.empty((n, k), np.float32)
+    a, lda = features.ctypes.data, features.strides[0] // features.itemsize
+    pw, po = wp.ctypes.data, out.ctypes.data
+    rb = max(_NATIVE_GEMM_MR, NATIVE_GEMM_BUF_BYTES // (4 * d))
+    mm = ker.mm16 if features.dtype == np.float16 else ker.mm32
+
+    def job(s: int, e: int) -> None:
+        buf = _buffer(rb, d).data_ptr() if features.dtype == np.float16 else None
+        pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC).data_ptr()
+        mm(a, lda, pw, kp, po, s, e, d, k, buf, rb, pad)
+
+    _run_blocks(n, rows or _native_rows(features), job)
+    return out
 
 
 def _native_for(features: np.ndarray) -> _Kernels | None:

@@ -29,6 +29,7 @@ def path(request, monkeypatch):
     monkeypatch.setattr(lm, "DOT_BLOCK_BYTES", 16 * 1024)
     monkeypatch.setattr(lm, "DOT_BLOCK_BYTES_F32", 16 * 1024)
     monkeypatch.setattr(lm, "NATIVE_BLOCK_BYTES", 8 * 1024)
+    monkeypatch.setattr(lm, "NATIVE_GEMM_BUF_BYTES", 4 * 1024)
     if request.param == "torch":
         monkeypatch.setattr(lm, "_NATIVE", False)
         return request.param
@@ -56,7 +57,7 @@ def _check(got, f, v, rtol=1e-5):
 
 
 @pytest.mark.parametrize("dtype", [np.float16, np.float32])
-@pytest.mark.parametrize("k", [None, 1, 2, 3, 8, 9, 40, 64])
+@pytest.mark.parametrize("k", [None, 1, 2, 3, 8, 9, 40, 64, 100])
 @pytest.mark.parametrize("n,d", [(1, 45), (7, 512), (1001, 45), (2049, 96)])
 def test_dot_matches_float64(path, dtype, k, n, d):
     f = _features(dtype, n, d)
@@ -128,7 +129,9 @@ def test_strided_features(path, dtype):
     v = np.random.default_rng(6).standard_normal(48).astype(np.float32)
     for view in (f[:, :48], f[::3, 16:64], f[::-1, :48], np.asfortranarray(f[:, :48])):
         _check(lm._dot(view, v), view, v)
-        _check(lm._dot(view, v[:, None] * np.ones(3, np.float32)), view, v[:, None] * np.ones(3, np.float32))
+        for k in (3, 20):
+            vk = v[:, None] * np.linspace(-1, 1, k, dtype=np.float32)
+            _check(lm._dot(view, vk), view, vk)
 
 
 def test_float32_features_are_not_copied(path):
