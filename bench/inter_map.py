@@ -55,15 +55,18 @@ def _one_blas_thread():
     return threadpool_limits(1)
 
 
-def naive_w2(X1: np.ndarray, X2: np.ndarray) -> tuple[float, float]:
+def naive_w2(X1: np.ndarray, X2: np.ndarray, one_thread: bool = True) -> tuple[float, float]:
     """Squared W2 by the textbook formula with scipy.linalg.sqrtm; returns (value, seconds of the
-    per-pair part, i.e. excluding the covariance estimates)."""
+    per-pair part, i.e. excluding the covariance estimates). ``one_thread``: scipy's BLAS limited
+    to one thread (its fastest setting on these shared cores); else the process default."""
+    import contextlib
+
     X1 = X1.astype(np.float64)
     X2 = X2.astype(np.float64)
     m1, m2 = X1.mean(0), X2.mean(0)
     P1, P2 = np.cov(X1.T), np.cov(X2.T)
     t = time.perf_counter()
-    with _one_blas_thread():  # its fastest setting on these shared cores (several threads: ~8x slower)
+    with _one_blas_thread() if one_thread else contextlib.nullcontext():
         S = sl.sqrtm(P2)
         T = sl.sqrtm(S @ P1 @ S)
     v = float(np.sum((m1 - m2) ** 2) + np.trace(P1) + np.trace(P2) - 2 * np.trace(T).real)
@@ -159,13 +162,14 @@ def main() -> int:
     nh = max(1, args.sample // 2)
     pick = np.r_[rng.choice(full_pairs, min(nh, len(full_pairs)), replace=False),
                  rng.choice(def_pairs, min(args.sample - nh, len(def_pairs)), replace=False)].astype(int)
-    times, rel_full, rel_def_sqrtm, rel_def_exact = [], [], [], []
+    times, times_default, rel_full, rel_def_sqrtm, rel_def_exact = [], [], [], [], []
     for p in pick:
         i, j = int(I[p]), int(J[p])
         Xi = make_set(args.seed, i, labels[i], sizes[i], D, label_means)
         Xj = make_set(args.seed, j, labels[j], sizes[j], D, label_means)
         v, dt = naive_w2(Xi, Xj)
         times.append(dt)
+        times_default.append(naive_w2(Xi, Xj, one_thread=False)[1])
         r = abs(W[p] - v) / abs(v)
         if big[i] and big[j]:
             rel_full.append(r)
@@ -178,8 +182,12 @@ def main() -> int:
         print(f"  pair ({i}, {j}) n = ({sizes[i]}, {sizes[j]}) {kind}: ours {W[p]:.12g}  sqrtm {v:.12g}  "
               f"rel {r:.2e}  naive {dt:.2f} s")
     naive = float(np.mean(times))
-    print(f"naive sqrtm: {naive:.3f} s per pair (mean of {len(times)}); ours {total / n_pairs * 1e3:.3f} ms per pair "
-          f"-> speed-up {naive / (total / n_pairs):.0f}x; naive full run would take about {naive * n_pairs / 3600:.1f} h")
+    naive_d = float(np.mean(times_default))
+    ours = total / n_pairs
+    print(f"naive sqrtm per pair (mean of {len(times)}): {naive:.3f} s with scipy's BLAS on one thread, {naive_d:.3f} s "
+          f"with the process default; ours {ours * 1e3:.3f} ms per pair (fits included)")
+    print(f"speed-up {naive / ours:.0f}x against the one-thread naive evaluation ({naive_d / ours:.0f}x against the "
+          f"default-threads one); a naive full run would take about {naive * n_pairs / 3600:.1f} h")
     print(f"max relative difference vs sqrtm, full-rank pairs: {max(rel_full, default=float('nan')):.2e}")
     if rel_def_sqrtm:
         print(f"rank-deficient pairs: max rel diff vs sqrtm {max(rel_def_sqrtm):.2e} (sqrtm's own rounding noise), "
