@@ -295,7 +295,8 @@ def _resolution_lines(resolution: Sequence[Mapping], y: str, ytitle: str, title:
     modes = list(dict.fromkeys(r["mode"] for r in resolution))
     groups = _groups(resolution)
     for method, enc, mode in keys:
-        rs = [r for r in resolution if r["method"] == method and r["encoder"] == enc and (not by_mode or r["mode"] == mode)]
+        rs = [r for r in resolution
+              if r["method"] == method and r["encoder"] == enc and (not by_mode or r["mode"] == mode)]
         if not by_mode:  # one line per group (size does not depend on the mode)
             seen = {}
             for r in rs:

@@ -50,9 +50,11 @@ header h1{margin:0;font-size:20px} header p{margin:4px 0 0;font-size:13px;color:
 .sim{background:#fef3c7;border:1px solid #f59e0b;color:#78350f;padding:8px 14px;margin:12px 24px;border-radius:4px;
      font-weight:bold}
 .simtag{color:#b45309;font-size:12px;font-weight:bold;margin-left:8px}
-main{padding:0 24px 40px} section{background:#fff;border:1px solid #e5e7eb;border-radius:6px;margin:16px 0;padding:12px 16px}
+main{padding:0 24px 40px}
+section{background:#fff;border:1px solid #e5e7eb;border-radius:6px;margin:16px 0;padding:12px 16px}
 h2{font-size:16px;margin:4px 0 8px} .cap{font-size:12px;color:#4b5563;margin:4px 0 8px}
-table.t{border-collapse:collapse;font-size:12px} table.t td,table.t th{border:1px solid #e5e7eb;padding:3px 8px;text-align:left}
+table.t{border-collapse:collapse;font-size:12px}
+table.t td,table.t th{border:1px solid #e5e7eb;padding:3px 8px;text-align:left}
 table.t th{background:#f3f4f6} code{font-size:12px}
 nav a{margin-right:12px;font-size:13px}
 """
@@ -158,7 +160,8 @@ def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bo
              f"<script type='text/javascript'>{get_plotlyjs()}</script></head><body>",
              "<header><h1>LSM Inspector: evaluation report</h1>"
              f"<p>{len(maps)} maps, preset <b>{html.escape(str(opts.get('preset', '')))}</b>, modes "
-             f"{html.escape(', '.join(opts.get('modes', [])))}; lsm-inspector {html.escape(str(vers.get('lsm_inspector', '')))}"
+             f"{html.escape(', '.join(opts.get('modes', [])))}; "
+             f"lsm-inspector {html.escape(str(vers.get('lsm_inspector', '')))}"
              f"</p></header>", sim, "<main>"]
     nav = [("maps", "Maps"), ("table1", "Table I")] + [(k, k.replace("_", " ")) for k in figs if k != "table1"] + \
         [("options", "Options")]

@@ -32,7 +32,7 @@ import numpy as np
 from . import __version__
 from .errors import Cancelled, LSMError
 from .io.atomic import atomic_path
-from .labels import UNLABELED, VOID, LabelSet
+from .labels import LabelSet
 from .latent_map import LatentMap
 from .metrics import (aggregate_by, all_pairs_w2, count_above_one, fit_gaussian, intra_map, label_kruskal,
                       separation, subsample_labels, threshold_free)
@@ -114,7 +114,8 @@ def make_options(name: str = "paper", **overrides) -> EvalOptions:
     if name == "paper":
         base = EvalOptions()
     elif name == "reference":
-        base = EvalOptions(preset="reference", queries="mpcat40+void", templates="vlmaps", segmentation_templates="none",
+        base = EvalOptions(preset="reference", queries="mpcat40+void", templates="vlmaps",
+                           segmentation_templates="none",
                            negatives="labels", postprocess="topdown", absent="zero", include_void=True,
                            subsample=None, normalise=False, w2_mean_term="norm")
     else:
@@ -610,7 +611,9 @@ def _evaluate(maps, *, options, preset, modes, queries, templates, subsample, se
                 a["n_voxels"].append(lvl["n_voxels"])
                 a["bits"].append(lvl["map_bits"])
     resolution = []
-    for (method, enc_id, cs, mode), a in sorted(res_acc.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][3], kv[0][2])):
+    order = sorted(res_acc, key=lambda k: (k[0], k[1], k[3], k[2]))  # method, encoder, mode, cell size
+    for method, enc_id, cs, mode in order:
+        a = res_acc[(method, enc_id, cs, mode)]
         agg = aggregate_by(a["rows"], ["method"], absent=absent, extra_means=["ap"])[0]
         bits = float(np.mean(a["bits"]))
         resolution.append({"method": method, "encoder": enc_id, "cell_size": cs, "mode": mode,

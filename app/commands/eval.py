@@ -101,7 +101,8 @@ def run(args) -> int:
     with progress_bar("eval", enabled=False if args.quiet else None) as progress:
         sub = lambda f, msg: progress(0.9 * f, msg)
         res = evaluate(maps, preset=args.preset, modes=args.modes, queries=queries, templates=args.templates,
-                       subsample="default" if args.subsample is False else args.subsample, seed=args.seed, resolutions=args.resolutions, encoder=args.encoder,
+                       subsample="default" if args.subsample is False else args.subsample, seed=args.seed,
+                       resolutions=args.resolutions, encoder=args.encoder,
                        force_encoder=args.force_encoder, jobs=args.jobs, progress=sub)
         with staged_output(out) as tmp:  # every file in a temporary folder, moved in at the end
             write_results(res, tmp)
