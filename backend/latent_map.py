@@ -463,7 +463,8 @@ def _dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
             mk = nat.mk16 if features.dtype == np.float16 else nat.mk32
 
             def job(s: int, e: int) -> None:
-                mk(a, lda, pw, po, s, e, d, k, _buffer(1, d).data_ptr())
+                tmp = _buffer(1, d)  # held while the kernel writes into it
+                mk(a, lda, pw, po, s, e, d, k, tmp.data_ptr())
         _run_blocks(n, rows, job)
         return out
     vt, ot = torch.from_numpy(v), torch.from_numpy(out)
@@ -931,9 +932,10 @@ def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int |
     mm = ker.mm16 if features.dtype == np.float16 else ker.mm32
 
     def job(s: int, e: int) -> None:
-        buf = _buffer(rb, d).data_ptr() if features.dtype == np.float16 else None
-        pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC).data_ptr()
-        mm(a, lda, pw, kp, po, s, e, d, k, buf, rb, pad)
+        # hold the tensors (not just their addresses) while the kernel writes into them
+        buf = _buffer(rb, d) if features.dtype == np.float16 else None
+        pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC)
+        mm(a, lda, pw, kp, po, s, e, d, k, None if buf is None else buf.data_ptr(), rb, pad.data_ptr())
 
     _run_blocks(n, rows or _native_rows(features), job)
     return out
