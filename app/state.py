@@ -538,20 +538,61 @@ class AppState:
         return out
 
     def _query(self, m: LatentMap, text: str, enc, q: QueryParams):
-        """``run_query`` with the 3D post-processing done by ``backend.evaluation.postprocess_fast``
-        (the same voxels as ``backend.query.postprocess``, computed on the mask's bounding box)."""
+        """``run_query`` with the 3D post-processing done by :mod:`app.server.postprocess` (the same
+        voxels as ``backend.query.postprocess``, computed on a smaller grid)."""
         kw = q.kwargs(self.force_encoder)
         pp = kw["postprocess_opts"]
+        if q.mode == "segmentation":
+            res = self._segmentation_query(m, text, enc, q.templates)
+            if res is not None:
+                return res
         if q.mode != "vlmaps" or pp.where != "3d":
             return run_query(m, text, enc, **kw)
         from dataclasses import replace as dc_replace
 
-        from backend.evaluation import postprocess_fast
+        from app.server.postprocess import postprocess as fast_postprocess
 
         res = run_query(m, text, enc, **{**kw, "postprocess_opts": dc_replace(pp, where="none")})
-        res.mask = postprocess_fast(m, res.raw_mask, pp)
+        res.mask = fast_postprocess(m, res.raw_mask, pp)
         res.options["postprocess"] = pp.__dict__.copy()
         return res
+
+    def _segmentation_query(self, m: LatentMap, text: str, enc, templates: str):
+        """Segmentation of a label-name query from the map's cached segmentation.
+
+        The predicted labels do not depend on the query when it is a label name (methods.md §2.3:
+        argmax over L'), so the map is segmented once per template set (as ``lsm eval`` does) and
+        each label query is a comparison. The result is what ``run_query(mode="segmentation")``
+        returns (same ``segment`` call, same scores). Free-text queries add themselves as a
+        candidate and go through ``run_query``.
+        """
+        from backend.encoders import check_texts
+        from backend.query import QueryResult, label_candidates, segment
+
+        (text,) = check_texts([text])
+        lab = m.label_set.find(text)
+        if lab is None or lab in (VOID, UNLABELED):
+            return None
+        key = (id(m), enc.id, templates)
+        with self.lock:
+            cache = getattr(self, "_seg_cache", None)
+            if cache is None:
+                cache = self._seg_cache = OrderedDict()
+            hit = cache.get(key)
+        if hit is None:
+            pred, cos = segment(m, enc, templates=templates, force_encoder=True, return_scores=True)
+            top2 = -np.partition(-cos, 1, axis=1)[:, :2]  # best and second-best cosine of each voxel
+            hit = (pred, cos, np.argmax(cos, axis=1), top2[:, 0].copy(), top2[:, 1].copy())
+            with self.lock:
+                cache[key] = hit
+                while len(cache) > 2:
+                    cache.popitem(last=False)
+        pred, cos, arg1, best1, best2 = hit
+        col = label_candidates(m)[0].index(lab)
+        others = np.where(arg1 == col, best2, best1)
+        s = (cos[:, col] - others).astype(np.float32)
+        return QueryResult(text, "segmentation", s, pred == lab, "cos(q) - max cos(other labels)", predicted=pred,
+                           options={"templates": templates})
 
     def _ground_truth(self, slot: SlotState, m: LatentMap, q: QueryParams, text: str) -> None:
         gt: list[Any] | None = None

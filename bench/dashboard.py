@@ -1,11 +1,13 @@
 """Dashboard responsiveness: query -> new colours at the viewer, through the real HTTP API.
 
-A 300k-voxel, 384-d map is made like the sample maps' features (the bundled minilm embeddings of
-the voxels' label names, plus noise and varying norms) over a procedural floor plan; a real
-dashboard (uvicorn + viser) serves it and a websocket client connected through the dashboard's
-``/viewer`` proxy stands in for the browser's 3D view.
+The map is a sample map (``backend.samples.generate_samples``: one simulated house, vlmaps-sim,
+minilm 384-d features) at the cell size that gives about 300k voxels (0.033 m: 321,860 voxels);
+a real dashboard (uvicorn + viser) serves it and a websocket client connected through the
+dashboard's ``/viewer`` proxy stands in for the browser's 3D view.
 
-Measured for 50 different queries (warm text cache: each query ran once before timing):
+Measured for 50 different queries (warm text cache: every text was embedded before timing, by a
+pass of threshold-mode queries; no query result is cached anywhere, so the timed queries compute
+everything but the text embeddings):
 
 - ``http``: from sending ``POST /api/query`` to its response. The route returns only after the
   new colours were set on the viser point cloud and the message was flushed to the connection.
@@ -15,7 +17,8 @@ Measured for 50 different queries (warm text cache: each query ran once before t
 and for 50 threshold-slider moves (``POST /api/query/threshold``). Targets (issue 5): query
 median <= 300 ms and p95 <= 600 ms; slider median <= 100 ms.
 
-    python bench/dashboard.py [--voxels 300000] [--modes vlmaps,threshold,segmentation]
+    python bench/dashboard.py [--cell-size 0.033] [--modes vlmaps,threshold,segmentation,relevancy]
+                              [--keep DIR] [--synthetic N]
 """
 
 from __future__ import annotations
@@ -143,7 +146,9 @@ def stats(xs: list[float]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--voxels", type=int, default=300_000)
+    ap.add_argument("--cell-size", type=float, default=0.033, help="cell size of the sample house (0.033 m: ~320k voxels)")
+    ap.add_argument("--synthetic", type=int, default=0,
+                    help="instead of a sample house, a synthetic floor plan with this many voxels")
     ap.add_argument("--modes", default="vlmaps,threshold,segmentation,relevancy")
     ap.add_argument("--keep", default=None, help="folder to keep the generated map in (reused when present)")
     args = ap.parse_args()
@@ -155,11 +160,24 @@ def main() -> int:
 
     folder = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="lsm-bench-"))
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"bench_{args.voxels}.lsm.h5"
     t = time.perf_counter()
-    if not path.exists():
-        make_map(path, args.voxels)
-        print(f"map: {path} ({args.voxels:,} voxels, 384-d float16) made in {time.perf_counter() - t:.1f} s")
+    if args.synthetic:
+        path = folder / f"bench_{args.synthetic}.lsm.h5"
+        if not path.exists():
+            make_map(path, args.synthetic)
+    else:
+        from backend.samples import generate_samples
+
+        path = folder / f"house00_vlmaps-sim_{args.cell_size:g}.lsm.h5"
+        if not path.exists():
+            generate_samples(folder, houses=1, cell_size=args.cell_size, methods=["vlmaps-sim"])
+    from backend.io import read_map
+
+    mm = read_map(path, mmap=True)
+    n_vox = mm.n
+    print(f"map: {path.name}: {n_vox:,} voxels, {mm.dim}-d {mm.features.dtype}, grid {mm.grid[0].shape} "
+          f"({'simulated sample house' if not args.synthetic else 'synthetic'}; ready in {time.perf_counter() - t:.1f} s)")
+    del mm
     ls = mpcat40()
     queries = [ls.readable(i) for i in ls.query_ids] + FREE_TEXT
     assert len(queries) == 50
@@ -173,9 +191,10 @@ def main() -> int:
         time.sleep(1.0)
         print(f"dashboard {dash.url}  viser 127.0.0.1:{dash.viewer.port}  torch threads: "
               f"{__import__('torch').get_num_threads()}  cpu count: {os.cpu_count()}")
+        for q in queries + ["other", "object"]:  # warm the text cache (embeddings only matter)
+            c.post("/api/query", json={"text": q, "mode": "threshold"})
+        c.post("/api/query", json={"text": "sofa", "mode": "relevancy"})  # and the relevancy negatives
         for mode in args.modes.split(","):
-            for q in queries:  # warm the text cache (and everything else) once
-                c.post("/api/query", json={"text": q, "mode": mode})
             http_ms, ws_ms, server_ms = [], [], []
             for q in queries:
                 t0 = time.perf_counter()
@@ -187,7 +206,7 @@ def main() -> int:
                 server_ms.append(r.json()["timing_ms"]["total"])
                 if last is not None:
                     ws_ms.append((last - t0) * 1e3)
-            print(f"\nquery, {mode} mode, 50 queries, warm text cache ({args.voxels:,} voxels)")
+            print(f"\nquery, {mode} mode, 50 queries, warm text cache ({n_vox:,} voxels)")
             print(f"  http (response after colours queued): {stats(http_ms)}")
             print(f"  ws   (colours at the stand-in viewer): {stats(ws_ms)}")
             print(f"  server time inside the route:           {stats(server_ms)}")
@@ -206,7 +225,7 @@ def main() -> int:
             sl_http.append((t1 - t0) * 1e3)
             if last is not None:
                 sl_ws.append((last - t0) * 1e3)
-        print(f"\nthreshold slider, 50 moves ({args.voxels:,} voxels)")
+        print(f"\nthreshold slider, 50 moves ({n_vox:,} voxels)")
         print(f"  http: {stats(sl_http)}")
         print(f"  ws:   {stats(sl_ws)}")
         print(f"  target median <= 100 ms: {statistics.median(sl_ws) / 100:.2f}x of budget")

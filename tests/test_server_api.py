@@ -181,6 +181,44 @@ def test_query_options_and_ground_truth(client, maps):
     assert r.json()["slots"][0]["n_matches"] == res.n_matches
 
 
+def test_fast_postprocess_equals_backend(maps):
+    """The dashboard's post-processing gives exactly the voxels of backend.query.postprocess."""
+    from app.server.postprocess import postprocess as fast
+    from backend.io import read_map
+    from backend.query import PostProcess, postprocess
+
+    m = read_map(maps[0])
+    rng = np.random.default_rng(3)
+    masks = [rng.random(m.n) < p for p in (0.02, 0.3, 0.9)] + [np.zeros(m.n, bool), m.labels == 10]
+    one = np.zeros(m.n, bool)
+    one[m.n // 2] = True
+    masks.append(one)
+    options = [PostProcess(), PostProcess(closing=False), PostProcess(blur=False), PostProcess(threshold=False),
+               PostProcess(dilation=False), PostProcess(closing_iterations=1, sigma=1.3, dilation_iterations=2),
+               PostProcess(where="topdown"), PostProcess(where="none")]
+    for mask in masks:
+        for pp in options:
+            np.testing.assert_array_equal(fast(m, mask, pp), postprocess(m, mask, pp), err_msg=str(pp))
+
+
+def test_segmentation_cache_equals_backend(dash, maps):
+    """Label queries in segmentation mode reuse the map's segmentation; same result as run_query."""
+    from backend.encoders import get_encoder
+    from backend.io import read_map
+    from backend.query import run_query
+
+    m = read_map(maps[0])
+    enc = get_encoder("minilm")
+    for text in ("sofa", "chest of drawers", "wall", "tv_monitor"):
+        for tpl in ("none", "openscene"):
+            a = run_query(m, text, enc, mode="segmentation", templates=tpl)
+            b = dash.state._segmentation_query(m, text, enc, tpl)
+            np.testing.assert_array_equal(a.mask, b.mask)
+            np.testing.assert_array_equal(a.scores, b.scores)
+            np.testing.assert_array_equal(a.predicted, b.predicted)
+    assert dash.state._segmentation_query(m, "place to sit", enc, "none") is None  # free text: run_query
+
+
 def test_query_errors(client):
     err(client.post("/api/query", json={"text": ""}), 400, "query", "empty")
     err(client.post("/api/query", json={"text": "   "}), 400, "query")
