@@ -54,11 +54,11 @@ def compose_png(rgba: np.ndarray, legend: dict | None, title: str, subtitle: str
     draw.text((pad, pad), title, fill=(20, 20, 20, 255), font=fb)
     if subtitle:
         draw.text((pad, pad + int(fs * 1.5)), subtitle, fill=(90, 90, 90, 255), font=f)
-    if legend:
-        items = legend.get("items") or []
-        cbar = legend.get("colorbar")
-        rows = [(it.get("color"), it["label"] + (f"  {it['count']:,}" if it.get("count") is not None else ""))
-                for it in items[:14] if it.get("color")]
+    items = (legend or {}).get("items") or []
+    cbar = (legend or {}).get("colorbar")
+    rows = [(it.get("color"), it["label"] + (f"  {it['count']:,}" if it.get("count") is not None else ""))
+            for it in items[:14] if it.get("color")]
+    if rows or cbar:
         line = fs + 6
         box_h = len(rows) * line + (3 * line if cbar else 0) + pad * 2
         box_w = max([draw.textlength(t, font=f) for _, t in rows] + [fs * 14 if cbar else 0]) + fs * 2 + pad * 3
