@@ -538,24 +538,13 @@ class AppState:
         return out
 
     def _query(self, m: LatentMap, text: str, enc, q: QueryParams):
-        """``run_query`` with the 3D post-processing done by :mod:`app.server.postprocess` (the same
-        voxels as ``backend.query.postprocess``, computed on a smaller grid)."""
+        """``run_query``, with label queries in segmentation mode answered from the cached segmentation."""
         kw = q.kwargs(self.force_encoder)
-        pp = kw["postprocess_opts"]
         if q.mode == "segmentation":
             res = self._segmentation_query(m, text, enc, q.templates)
             if res is not None:
                 return res
-        if q.mode != "vlmaps" or pp.where != "3d":
-            return run_query(m, text, enc, **kw)
-        from dataclasses import replace as dc_replace
-
-        from app.server.postprocess import postprocess as fast_postprocess
-
-        res = run_query(m, text, enc, **{**kw, "postprocess_opts": dc_replace(pp, where="none")})
-        res.mask = fast_postprocess(m, res.raw_mask, pp)
-        res.options["postprocess"] = pp.__dict__.copy()
-        return res
+        return run_query(m, text, enc, **kw)
 
     def _segmentation_query(self, m: LatentMap, text: str, enc, templates: str):
         """Segmentation of a label-name query from the map's cached segmentation.

@@ -183,3 +183,28 @@ def test_bad_mode_and_options(minilm, small_map):
         run_query(small_map, "sofa", minilm, mode="relevancy", temperature=0)
     with pytest.raises(LSMError, match="template"):
         run_query(small_map, "sofa", minilm, templates="fancy")
+
+
+@pytest.mark.parametrize("closing,blur,thr,dilation", [(1, 1, 1, 1), (1, 0, 1, 1), (0, 1, 0, 1), (1, 1, 1, 0)])
+def test_postprocess_on_sparse_maps_equals_scipy_on_the_whole_box(closing, blur, thr, dilation):
+    """Sparse occupancy and a mask in one corner: the cropped grid gives the whole-box answer."""
+    rng = np.random.default_rng(closing * 8 + blur * 4 + thr * 2 + dilation)
+    shape = (30, 24, 10)
+    occ = np.flatnonzero(rng.random(np.prod(shape)) < 0.4)
+    idx = np.stack(np.unravel_index(occ, shape), 1)
+    m = LatentMap(idx, rng.standard_normal((len(idx), 8)).astype(np.float32), 0.05)
+    mask = (idx[:, 0] < 12) & (idx[:, 1] < 10) & (rng.random(len(idx)) < 0.6)
+    pp = PostProcess(closing=bool(closing), blur=bool(blur), threshold=bool(thr), dilation=bool(dilation))
+    got = postprocess(m, mask, pp)
+    p = 10
+    g = np.pad(m.to_dense(mask, fill=False), p)
+    if closing:
+        g = ndimage.binary_closing(g, structure=CROSS_3D, iterations=3)
+    if blur:
+        b = ndimage.gaussian_filter(g.astype(np.float64), sigma=0.8, truncate=3.0)
+        g = b > 0.5 if thr else b > 0
+    if dilation:
+        g = ndimage.binary_dilation(g, structure=CROSS_3D)
+    expect = m.from_dense(g[p:-p, p:-p, p:-p])
+    assert np.array_equal(got, expect)
+    assert not postprocess(m, np.zeros(m.n, bool), pp).any()

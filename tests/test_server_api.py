@@ -181,26 +181,6 @@ def test_query_options_and_ground_truth(client, maps):
     assert r.json()["slots"][0]["n_matches"] == res.n_matches
 
 
-def test_fast_postprocess_equals_backend(maps):
-    """The dashboard's post-processing gives exactly the voxels of backend.query.postprocess."""
-    from app.server.postprocess import postprocess as fast
-    from backend.io import read_map
-    from backend.query import PostProcess, postprocess
-
-    m = read_map(maps[0])
-    rng = np.random.default_rng(3)
-    masks = [rng.random(m.n) < p for p in (0.02, 0.3, 0.9)] + [np.zeros(m.n, bool), m.labels == 10]
-    one = np.zeros(m.n, bool)
-    one[m.n // 2] = True
-    masks.append(one)
-    options = [PostProcess(), PostProcess(closing=False), PostProcess(blur=False), PostProcess(threshold=False),
-               PostProcess(dilation=False), PostProcess(closing_iterations=1, sigma=1.3, dilation_iterations=2),
-               PostProcess(where="topdown"), PostProcess(where="none")]
-    for mask in masks:
-        for pp in options:
-            np.testing.assert_array_equal(fast(m, mask, pp), postprocess(m, mask, pp), err_msg=str(pp))
-
-
 def test_segmentation_cache_equals_backend(dash, maps):
     """Label queries in segmentation mode reuse the map's segmentation; same result as run_query."""
     from backend.encoders import get_encoder
