@@ -295,78 +295,6 @@ def _map_names(maps: Sequence[LatentMap]) -> list[str]:
     return out
 
 
-def _dilate_cross(a: np.ndarray) -> np.ndarray:
-    """One binary dilation with the 6-connected cross (outside the array counts as False)."""
-    out = a.copy()
-    for ax in range(a.ndim):
-        lo = [slice(None)] * a.ndim
-        hi = [slice(None)] * a.ndim
-        lo[ax], hi[ax] = slice(1, None), slice(None, -1)
-        out[tuple(lo)] |= a[tuple(hi)]
-        out[tuple(hi)] |= a[tuple(lo)]
-    return out
-
-
-def _erode_cross(a: np.ndarray) -> np.ndarray:
-    """One binary erosion with the 6-connected cross (outside counts as False, as scipy's default)."""
-    out = a.copy()
-    for ax in range(a.ndim):
-        lo = [slice(None)] * a.ndim
-        hi = [slice(None)] * a.ndim
-        lo[ax], hi[ax] = slice(1, None), slice(None, -1)
-        out[tuple(lo)] &= a[tuple(hi)]
-        out[tuple(hi)] &= a[tuple(lo)]
-        edge = [slice(None)] * a.ndim
-        edge[ax] = 0
-        out[tuple(edge)] = False
-        edge[ax] = -1
-        out[tuple(edge)] = False
-    return out
-
-
-def postprocess_fast(m: LatentMap, mask: np.ndarray, pp) -> np.ndarray:
-    """``backend.query.postprocess`` for ``where="3d"``, same voxels, faster.
-
-    Two exact shortcuts: (1) closing, blur + threshold and dilation only reach ``pad`` cells
-    beyond the mask (the margin the query engine pads with), so they run on the mask's bounding box
-    grown by that margin; (2) binary closing / dilation with the 6-connected cross are done with
-    array shifts (iterated, outside = False as in scipy.ndimage). The Gaussian blur is
-    scipy.ndimage.gaussian_filter as in the query engine. Top-down and ``none`` post-processing
-    are delegated unchanged. Tested equal to ``backend.query.postprocess``.
-    """
-    from scipy import ndimage
-
-    from .query import postprocess
-
-    mask = np.asarray(mask, bool)
-    if pp.where != "3d" or not pp.active or not mask.any():
-        return postprocess(m, mask, pp)
-    pad = (pp.closing_iterations if pp.closing else 0) + (pp.dilation_iterations if pp.dilation else 0) + \
-        (int(np.ceil(pp.sigma * pp.truncate)) if pp.blur else 0) + 1
-    sel = m.indices[mask]
-    lo = sel.min(axis=0) - 2 * pad
-    hi = sel.max(axis=0) + 2 * pad + 1
-    inside = np.all((m.indices >= lo) & (m.indices < hi), axis=1)
-    g = np.zeros(tuple((hi - lo).tolist()), bool)
-    loc_m = sel - lo
-    g[loc_m[:, 0], loc_m[:, 1], loc_m[:, 2]] = True
-    if pp.closing:
-        for _ in range(pp.closing_iterations):
-            g = _dilate_cross(g)
-        for _ in range(pp.closing_iterations):
-            g = _erode_cross(g)
-    if pp.blur:
-        b = ndimage.gaussian_filter(g.astype(np.float32), sigma=pp.sigma, truncate=pp.truncate)
-        g = b > 0.5 if pp.threshold else b > 0
-    if pp.dilation:
-        for _ in range(pp.dilation_iterations):
-            g = _dilate_cross(g)
-    loc = m.indices[inside] - lo
-    out = np.zeros(m.n, bool)
-    out[inside] = g[loc[:, 0], loc[:, 1], loc[:, 2]]
-    return out
-
-
 def _query_rows(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
                 tick: Callable[[float], None]) -> list[dict]:
     """Queryability rows of one map at its own cell size, every mode and query."""
@@ -398,9 +326,8 @@ def _query_rows(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: Ev
                     mask = run_query(m, q.text, enc, mode="segmentation", templates=seg_tpl,
                                      force_encoder=force).mask
             elif mode == "vlmaps":
-                raw = run_query(m, q.text, enc, mode="vlmaps", templates=opts.templates, negatives=opts.negatives,
-                                postprocess_opts=PostProcess(where="none"), force_encoder=force).mask
-                mask = postprocess_fast(m, raw, pp)
+                mask = run_query(m, q.text, enc, mode="vlmaps", templates=opts.templates, negatives=opts.negatives,
+                                 postprocess_opts=pp, force_encoder=force).mask
             else:
                 mask = run_query(m, q.text, enc, mode=mode, templates=opts.templates, force_encoder=force).mask
             c = confusion_counts(mask, truth, ev)

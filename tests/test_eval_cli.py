@@ -211,22 +211,3 @@ def test_reference_preset_and_errors(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "missing"), "--out", str(tmp_path / "z"), "--quiet"]) == 2
     assert find_maps([tmp_path])  # the inputs are untouched
 
-
-def test_fast_postprocess_equals_the_query_engine(samples):
-    """The evaluation's post-processing shortcut gives exactly backend.query.postprocess's voxels."""
-    from backend.evaluation import postprocess_fast
-    from backend.query import PostProcess, postprocess
-
-    m = read_map(sorted(find_maps([samples]))[0])
-    rng = np.random.default_rng(0)
-    options = [PostProcess(), PostProcess(closing=False), PostProcess(blur=False), PostProcess(threshold=False),
-               PostProcess(dilation=False, closing_iterations=2), PostProcess(dilation_iterations=2, sigma=1.3),
-               PostProcess(where="topdown"), PostProcess(where="none")]
-    labs = np.unique(m.labels)
-    for k in range(6):
-        lab = labs[k % len(labs)]
-        raw = ((m.labels == lab) & (rng.random(m.n) < rng.uniform(0.2, 0.95))) | (rng.random(m.n) < 0.002 * k)
-        for pp in options:
-            np.testing.assert_array_equal(postprocess_fast(m, raw, pp), postprocess(m, raw, pp))
-    empty = np.zeros(m.n, bool)
-    np.testing.assert_array_equal(postprocess_fast(m, empty, PostProcess()), postprocess(m, empty, PostProcess()))
