@@ -24,7 +24,7 @@ import time
 import numpy as np
 import torch
 
-from backend import LatentMap, MapMeta
+from backend import LatentMap, MapMeta, products
 from backend.encoders import TableEncoder
 from backend.io import write_map
 from backend.labels import mpcat40
@@ -90,9 +90,7 @@ def main() -> None:
         np.savez(table, texts=np.array(names), vectors=rng.standard_normal((len(names), d)).astype(np.float32))
         enc = TableEncoder(table)
         m = LatentMap(idx, feats, 0.05, meta=MapMeta(encoder=enc.id, method="bench"))
-        from backend import latent_map
-
-        native = latent_map._native_for(m.features)
+        native = products._native_for(m.features)
         print(f"map: N={n:,} D={d} float16 ({feats.nbytes / 2**30:.2f} GiB), torch threads "
               f"{torch.get_num_threads()}, cores {os.cpu_count()}, native kernels "
               f"{'yes' if native is not None else 'no'}; {load()}")

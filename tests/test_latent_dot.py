@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from backend import LatentMap, LSMError
-from backend import latent_map as lm
+from backend import products as lm
 
 
 def _reset_native(monkeypatch):
@@ -63,7 +63,7 @@ def test_dot_matches_float64(path, dtype, k, n, d):
     f = _features(dtype, n, d)
     rng = np.random.default_rng(1)
     v = rng.standard_normal(d if k is None else (d, k)).astype(np.float32) * 0.05
-    got = lm._dot(f, v)
+    got = lm.dot(f, v)
     _check(got, f, v)
     zero = np.all(f == 0, axis=1)
     assert np.all(got[zero] == 0)
@@ -90,7 +90,7 @@ def test_latent_map_dot_and_cosine(path, dtype):
 @pytest.mark.parametrize("dtype", [np.float16, np.float32])
 def test_norms_match_float64(path, dtype):
     f = _features(dtype, 2345, 77)
-    got = lm._norms(f)
+    got = lm.row_norms(f)
     ref = np.linalg.norm(f.astype(np.float64), axis=1)
     assert got.dtype == np.float32 and np.allclose(got, ref, rtol=1e-5, atol=0)
     assert np.all(got[::7] == 0)
@@ -115,9 +115,9 @@ def test_read_only_memmap(path, tmp_path, dtype):
     v = np.random.default_rng(5).standard_normal((40, 4)).astype(np.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        got = lm._dot(mm, v)
-        got1 = lm._dot(mm, v[:, 0])
-        nrm = lm._norms(mm)
+        got = lm.dot(mm, v)
+        got1 = lm.dot(mm, v[:, 0])
+        nrm = lm.row_norms(mm)
     _check(got, f, v)
     _check(got1, f, v[:, 0])
     assert np.allclose(nrm, np.linalg.norm(f.astype(np.float64), axis=1), rtol=1e-5)
@@ -128,19 +128,19 @@ def test_strided_features(path, dtype):
     f = _features(dtype, 1200, 80)
     v = np.random.default_rng(6).standard_normal(48).astype(np.float32)
     for view in (f[:, :48], f[::3, 16:64], f[::-1, :48], np.asfortranarray(f[:, :48])):
-        _check(lm._dot(view, v), view, v)
+        _check(lm.dot(view, v), view, v)
         for k in (3, 20):
             vk = v[:, None] * np.linspace(-1, 1, k, dtype=np.float32)
-            _check(lm._dot(view, vk), view, vk)
+            _check(lm.dot(view, vk), view, vk)
 
 
 def test_float32_features_are_not_copied(path):
     f = _features(np.float32, 4000, 256)  # 4 MB
     v = np.ones((256, 2), np.float32)
-    lm._dot(f, v)  # warm: workers, buffers
+    lm.dot(f, v)  # warm: workers, buffers
     tracemalloc.start()
     try:
-        out = lm._dot(f, v)
+        out = lm.dot(f, v)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -151,11 +151,11 @@ def test_concurrent_calls(path):
     f = _features(np.float16, 5000, 64)
     rng = np.random.default_rng(7)
     vs = [rng.standard_normal((64,) if i % 2 else (64, 3)).astype(np.float32) for i in range(8)]
-    want = [lm._dot(f, v) for v in vs]
+    want = [lm.dot(f, v) for v in vs]
     got = [None] * len(vs)
 
     def run(i):
-        got[i] = lm._dot(f, vs[i])
+        got[i] = lm.dot(f, vs[i])
 
     ths = [threading.Thread(target=run, args=(i,)) for i in range(len(vs))]
     for t in ths:
@@ -191,4 +191,4 @@ def test_native_can_be_switched_off(monkeypatch):
     assert lm._native() is None
     f = _features(np.float16, 100, 16)
     monkeypatch.setattr(lm, "NATIVE_MIN_VALUES", 0)
-    _check(lm._dot(f, np.ones(16, np.float32)), f, np.ones(16, np.float32))
+    _check(lm.dot(f, np.ones(16, np.float32)), f, np.ones(16, np.float32))
