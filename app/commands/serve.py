@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -68,4 +69,9 @@ def run(args) -> int:
     except KeyboardInterrupt:
         pass
     print("lsm serve: stopped", file=sys.stderr)
-    return 0
+    # Everything is stopped and both ports are free. Skip interpreter teardown: a native library's
+    # static destructors (a C++ thread still joinable) intermittently abort the process there after a
+    # clean stop, which would turn a clean Ctrl-C into exit code 134.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
