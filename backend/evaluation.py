@@ -499,7 +499,10 @@ def _evaluate(maps, *, options, preset, modes, queries, templates, subsample, se
         for k, m in enumerate(maps):
             per[k] = _one_map(k, m, names[k], qs, encs[k], opts, force_encoder, tick_for(k))
     else:
-        with ThreadPoolExecutor(max_workers=min(jobs, len(maps)), thread_name_prefix="lsm-eval") as ex:
+        import torch
+
+        with ThreadPoolExecutor(max_workers=min(jobs, len(maps)), thread_name_prefix="lsm-eval",
+                                initializer=torch.set_num_threads, initargs=(1,)) as ex:
             futs = [ex.submit(_one_map, k, m, names[k], qs, encs[k], opts, force_encoder, tick_for(k))
                     for k, m in enumerate(maps)]
             try:

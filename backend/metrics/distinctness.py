@@ -425,7 +425,10 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
                 if cancelled.is_set():
                     break
     else:
-        with torch_threads(1), ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="lsm-w2") as ex:
+        # each worker sets its own OpenMP thread count: the setting is per thread, and a worker left
+        # at the default runs every LAPACK call on all cores at once (3x slower on 2 shared cores)
+        with torch_threads(1), ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="lsm-w2",
+                                                  initializer=torch.set_num_threads, initargs=(1,)) as ex:
             futs = [ex.submit(do_set, i) for i in order]
             try:
                 for f in futs:
