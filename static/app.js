@@ -513,7 +513,10 @@ async function refreshEval() {
   for (const [k, id] of Object.entries(place)) {
     const f = figs[k];
     if (!f || f.empty) { emptyPlot(id, (f && f.empty) || "not available for this map set"); continue; }
-    $("#" + id).innerHTML = "";
+    const el = $("#" + id);
+    // drop a "computing…" message; an existing plot must stay for Plotly.react (clearing its DOM
+    // under Plotly leaves a blank panel on the next refresh)
+    if (!el.data) el.innerHTML = "";
     const layout = Object.assign({}, f.layout || {}, { autosize: true, font: FONT, paper_bgcolor: "#fff", plot_bgcolor: "#fff" });
     layout.margin = { l: 56, r: 14, t: k === "box" ? 40 : 24, b: k === "box" ? 120 : 118 };
     layout.legend = k === "box" ? Object.assign({}, layout.legend || {}, { font: { size: 10 } })
