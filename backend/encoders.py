@@ -221,6 +221,16 @@ _ENCODERS: dict[str, TextEncoder] = {}
 _ENC_LOCK = threading.Lock()
 
 
+# The encoder a map's features most likely come from when its files do not say (LSeg maps are
+# 512-d CLIP ViT-B/32, OpenSeg maps 768-d ViT-L/14@336px; formats.md): used by the importers.
+ENCODER_BY_DIM = {512: "clip:ViT-B-32", 768: "clip:ViT-L-14-336"}
+
+
+def default_encoder_id(dim: int) -> str:
+    """The recorded encoder id of an imported map of feature dimension ``dim`` ("unknown" if none fits)."""
+    return ENCODER_BY_DIM.get(int(dim), "unknown")
+
+
 def encoder_kinds() -> list[str]:
     return ["minilm", "hf-clip:<dir>", "open-clip:<arch>:<checkpoint>", "table:<file.npz>"]
 

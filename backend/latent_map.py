@@ -61,6 +61,7 @@ class LatentMap:
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
         self._norms: np.ndarray | None = None
+        self._inv_norms: np.ndarray | None = None
         self._unit: np.ndarray | None = None
         self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
@@ -213,10 +214,18 @@ class LatentMap:
                            f"dimension {self.dim}", path=self.path, field="features")
         return dot(self.features, v)
 
+    @property
+    def inv_norms(self) -> np.ndarray:
+        """(N,) float32 1 / norm of every feature row, 0 for zero rows (a zero vector has cosine 0)."""
+        if self._inv_norms is None:
+            n = self.norms
+            self._inv_norms = np.where(n > 0, 1.0 / np.maximum(n, 1e-30), 0.0).astype(np.float32)
+        return self._inv_norms
+
     def cosine(self, vectors: np.ndarray) -> np.ndarray:
         """Cosine similarity of every voxel with unit ``vectors`` (D,) or (D, K); zero rows give 0."""
         d = self.dot(vectors)
-        inv = np.where(self.norms > 0, 1.0 / np.maximum(self.norms, 1e-30), 0.0).astype(np.float32)
+        inv = self.inv_norms
         return d * (inv if d.ndim == 1 else inv[:, None])
 
     # ------------------------------------------------------------------ grid
