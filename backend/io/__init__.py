@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import LSMError
-from .native import SUFFIX, read_map, write_map
+from .native import SUFFIX, MapHeader, read_header, read_map, write_map
 from .openscene import import_openscene  # noqa: F401
 from .torchsafe import safe_torch_load  # noqa: F401
 from .vlmaps import import_vlmaps  # noqa: F401
 
-__all__ = ["read_map", "write_map", "load_map", "find_maps", "SUFFIX"]
+__all__ = ["read_map", "read_header", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX"]
 
 
 def load_map(path: str | Path, *, mmap: bool = False):

@@ -13,8 +13,8 @@ instances int32 (N,), rgb uint8 (N, 3), weights float32 (N,).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import h5py
 import numpy as np
@@ -28,7 +28,28 @@ FORMAT_VERSION = 1
 SUFFIX = ".lsm.h5"
 OPTIONAL = {"labels": np.int16, "instances": np.int32, "rgb": np.uint8, "weights": np.float32}
 
-Progress = Callable[[float, str], object] | None
+from ..progress import Progress, tick
+
+
+@dataclass(frozen=True)
+class MapHeader:
+    """What a map file says about itself without reading its features (attributes, dataset shapes)."""
+
+    path: Path
+    scene: str
+    method: str
+    encoder: str
+    label_set: str
+    cell_size: float
+    n_voxels: int
+    dim: int
+    dtype: str
+    simulated: bool
+    has_labels: bool
+    has_instances: bool
+    has_rgb: bool
+    has_weights: bool
+    format_version: int
 
 
 def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> Path:
@@ -56,8 +77,7 @@ def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> P
             step = max(1, (64 << 20) // max(1, m.features.shape[1] * m.features.itemsize))
             for s in range(0, m.n, step):
                 f[s:s + step] = m.features[s:s + step]
-                if progress:
-                    progress(min(1.0, (s + step) / m.n), "writing features")
+                tick(progress, (s + step) / m.n, "writing features")
             for name, dt in OPTIONAL.items():
                 v = getattr(m, name)
                 if v is not None:
@@ -90,6 +110,67 @@ def _attr(h, path, name, kind=str, default=None):
     return v
 
 
+def _open(path: Path) -> h5py.File:
+    if not path.is_file():
+        raise LSMError("no such file", path=path)
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise LSMError(f"not a readable HDF5 file ({e.__class__.__name__}: {e}); "
+                       f"expected a {SUFFIX} map", path=path) from None
+
+
+def _check(h: h5py.File, path: Path) -> h5py.Dataset:
+    """Check the format attributes and the two required datasets; returns the features dataset."""
+    fmt = _attr(h, path, "format", default="?")
+    if fmt != FORMAT:
+        raise LSMError(f"attribute 'format' is {fmt!r}, expected {FORMAT!r} (is this a VLMaps or "
+                       f"OpenScene file? use `lsm import`)", path=path, field="format")
+    ver = int(h.attrs.get("format_version", -1))
+    if ver != FORMAT_VERSION:
+        raise LSMError(f"format_version {ver} is not supported (expected {FORMAT_VERSION})",
+                       path=path, field="format_version")
+    for name in ("indices", "features"):
+        if name not in h or not isinstance(h[name], h5py.Dataset):
+            raise LSMError("missing dataset", path=path, field=name)
+    fd = h["features"]
+    if fd.ndim != 2 or fd.dtype not in (np.float16, np.float32):
+        raise LSMError(f"expected float16/float32 (N, D), got {fd.dtype} {fd.shape}", path=path, field="features")
+    return fd
+
+
+def _meta(h: h5py.File, path: Path) -> MapMeta:
+    return MapMeta(
+        method=_attr(h, path, "method"),
+        encoder=_attr(h, path, "encoder"),
+        label_set=_attr(h, path, "label_set", default="mpcat40"),
+        scene=_attr(h, path, "scene", default=path.name.removesuffix(SUFFIX)),
+        sources=tuple(_attr(h, path, "sources", "json", default="[]")),
+        simulated=_attr(h, path, "simulated", bool, default=False),
+        extra=_attr(h, path, "extra", "json", default="{}"),
+    )
+
+
+def read_header(path: str | Path) -> MapHeader:
+    """The map's attributes and dataset shapes; reads no feature, label or index data."""
+    path = Path(path)
+    h = _open(path)
+    try:
+        with h:
+            fd = _check(h, path)
+            meta = _meta(h, path)
+            return MapHeader(path=path, scene=meta.scene, method=meta.method, encoder=meta.encoder,
+                             label_set=meta.label_set, cell_size=_attr(h, path, "cell_size", float),
+                             n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
+                             simulated=meta.simulated, has_labels="labels" in h, has_instances="instances" in h,
+                             has_rgb="rgb" in h, has_weights="weights" in h,
+                             format_version=int(h.attrs.get("format_version", -1)))
+    except LSMError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
+
+
 def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
     """Read a ``.lsm.h5`` map.
 
@@ -97,30 +178,10 @@ def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
     ``mmap=True`` memory-mapped from the file, so a 1 GB matrix needs about 1 GB of memory.
     """
     path = Path(path)
-    if not path.is_file():
-        raise LSMError("no such file", path=path)
-    try:
-        h = h5py.File(path, "r")
-    except OSError as e:
-        raise LSMError(f"not a readable HDF5 file ({e.__class__.__name__}: {e}); "
-                       f"expected a {SUFFIX} map", path=path) from None
+    h = _open(path)
     try:
         with h:
-            fmt = _attr(h, path, "format", default="?")
-            if fmt != FORMAT:
-                raise LSMError(f"attribute 'format' is {fmt!r}, expected {FORMAT!r} (is this a VLMaps or "
-                               f"OpenScene file? use `lsm import`)", path=path, field="format")
-            ver = int(h.attrs.get("format_version", -1))
-            if ver != FORMAT_VERSION:
-                raise LSMError(f"format_version {ver} is not supported (expected {FORMAT_VERSION})",
-                               path=path, field="format_version")
-            for name in ("indices", "features"):
-                if name not in h or not isinstance(h[name], h5py.Dataset):
-                    raise LSMError("missing dataset", path=path, field=name)
-            fd = h["features"]
-            if fd.ndim != 2 or fd.dtype not in (np.float16, np.float32):
-                raise LSMError(f"expected float16/float32 (N, D), got {fd.dtype} {fd.shape}",
-                               path=path, field="features")
+            fd = _check(h, path)
             if mmap and fd.id.get_offset() is not None and fd.chunks is None and fd.compression is None:
                 features = np.memmap(path, dtype=fd.dtype, mode="r", offset=fd.id.get_offset(), shape=fd.shape)
             else:
@@ -131,15 +192,7 @@ def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
             for name in OPTIONAL:
                 if name in h:
                     arrays[name] = h[name][()]
-            meta = MapMeta(
-                method=_attr(h, path, "method"),
-                encoder=_attr(h, path, "encoder"),
-                label_set=_attr(h, path, "label_set", default="mpcat40"),
-                scene=_attr(h, path, "scene", default=path.name.removesuffix(SUFFIX)),
-                sources=tuple(_attr(h, path, "sources", "json", default="[]")),
-                simulated=_attr(h, path, "simulated", bool, default=False),
-                extra=_attr(h, path, "extra", "json", default="{}"),
-            )
+            meta = _meta(h, path)
             cell = _attr(h, path, "cell_size", float)
             origin = _attr(h, path, "origin", "vec3")
     except LSMError:
