@@ -8,9 +8,11 @@ from scipy import ndimage
 
 from backend import LatentMap, LSMError, MapMeta
 from backend.encoders import embed_texts
-from backend.query import (CROSS_2D, CROSS_3D, PostProcess, default_truth, postprocess, run_query, segment,
-                           truth_mask)
+from backend.query import PostProcess, default_truth, postprocess, run_query, segment, truth_mask
 from conftest import labelled_map
+
+CROSS_3D = ndimage.generate_binary_structure(3, 1)  # 6-connected cross, the structuring element of the steps
+CROSS_2D = ndimage.generate_binary_structure(2, 1)  # 4-connected cross (top-down)
 
 
 def test_every_mode_finds_the_label(minilm, small_map):

@@ -1,0 +1,138 @@
+"""The query modes (methods.md §2), one registry entry each, and :func:`run` that dispatches to them.
+
+- ``segmentation`` (default): predicted label = argmax over the label set (plus q if it is free
+  text); mask = predicted == q; score = cos(f, t_q) - max over the other candidates.
+- ``threshold``: score = cos(f, t_q); mask = score >= threshold.
+- ``vlmaps``: score = cos(f, t_q) - max_n cos(f, t_n) over the negatives ("other", or every label
+  name plus "other"); mask = score > 0, then post-processing on the dense grid (closing, blur,
+  threshold, dilation; in 3D, or top-down in 2D as the reference code does).
+- ``relevancy``: LERF-style r = min_n exp(s_q/T) / (exp(s_q/T) + exp(s_n/T)); mask = r >= cutoff.
+
+Zero feature vectors have similarity 0 with everything and are never predicted as any label.
+A new mode is one :func:`register_mode` call with its options (names of backend/query/options.py
+entries); the CLI, the server and the page pick it up from the registry.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..encoders import TextEncoder, embed_texts
+from ..latent_map import LatentMap
+from .params import DEFAULT_MODE, QueryParams
+from .postprocess import postprocess
+from .registry import QueryMode, QueryResult, Scored, get_mode, mode_names, register_mode
+from .segmentation import SCORE_NAME, SegmentationCache, label_candidates, label_of, segment
+
+POSTPROCESS_OPTIONS = ("postprocess.where", "postprocess.closing", "postprocess.blur", "postprocess.threshold",
+                       "postprocess.dilation")
+
+
+# ---------------------------------------------------------------------------------- segmentation
+def _segmentation(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
+    if cache is not None:
+        hit = cache.query(m, text, encoder, p.templates)
+        if hit is not None:
+            return Scored(hit.scores, hit.mask, predicted=hit.predicted)
+    lab = label_of(m, text)
+    extra = [] if lab is not None else [text]
+    pred, cos = segment(m, encoder, templates=p.templates, extra=extra, force_encoder=True, return_scores=True)
+    col = label_candidates(m)[0].index(lab) if not extra else cos.shape[1] - 1
+    target = lab if not extra else -2
+    others = np.delete(cos, col, axis=1)
+    return Scored(cos[:, col] - others.max(axis=1), pred == target, predicted=pred)
+
+
+register_mode(QueryMode(
+    "segmentation", "Segmentation",
+    "every voxel gets its best-matching label (the query itself competes when it is not a label name); "
+    "matches = voxels labelled with the query", options=("templates",), score_name=SCORE_NAME,
+    compute=_segmentation))
+
+
+# ---------------------------------------------------------------------------------- threshold
+def _at_threshold(scores: np.ndarray, tau: float, m: LatentMap) -> np.ndarray:
+    return scores >= tau
+
+
+def _threshold(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
+    s = m.cosine(embed_texts(encoder, [text], p.templates)[0])
+    return Scored(s, _at_threshold(s, p.threshold, m))
+
+
+register_mode(QueryMode(
+    "threshold", "Threshold", "matches = voxels whose cosine similarity with the query is >= the threshold",
+    options=("templates", "threshold"), score_name="cosine similarity", compute=_threshold,
+    movable="threshold", mask_at=_at_threshold))
+
+
+# ---------------------------------------------------------------------------------- vlmaps
+def _vlmaps(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
+    if p.negatives == "other":
+        tq, to = embed_texts(encoder, [text, "other"], p.templates)
+        # cos(f,q) > cos(f,o)  <=>  f.(q - o) > 0 : one matrix-vector product on raw features
+        d = m.dot(tq - to)
+        s = d * m.inv_norms
+        raw = d > 0
+    else:  # "labels": every label name but the query's own, plus "other"
+        lab = m.label_set.find(text)
+        neg = [n for i, n in zip(*label_candidates(m)) if i != lab] + ["other"]
+        c = m.cosine(embed_texts(encoder, [text] + neg, p.templates).T)
+        s = c[:, 0] - c[:, 1:].max(axis=1)
+        raw = s > 0  # argmax is q (ties are not q)
+    raw &= m.norms > 0
+    return Scored(s, postprocess(m, raw, p.postprocess), raw_mask=raw)
+
+
+register_mode(QueryMode(
+    "vlmaps", "VLMaps",
+    "matches = voxels more similar to the query than to the negatives, then the VLMaps post-processing",
+    options=("templates", "negatives") + POSTPROCESS_OPTIONS, score_name="cos(q) - max cos(negatives)",
+    compute=_vlmaps))
+
+
+# ---------------------------------------------------------------------------------- relevancy
+def _at_cutoff(scores: np.ndarray, cutoff: float, m: LatentMap) -> np.ndarray:
+    return (scores >= cutoff) & (m.norms > 0)
+
+
+def _relevancy(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
+    c = m.cosine(embed_texts(encoder, [text, *p.relevancy_negatives], p.templates).T)
+    # min_n sigmoid((s_q - s_n)/T) = sigmoid((s_q - max_n s_n)/T)
+    z = (c[:, 0] - c[:, 1:].max(axis=1)) / p.temperature
+    r = (1.0 / (1.0 + np.exp(-z.astype(np.float64)))).astype(np.float32)
+    return Scored(r, _at_cutoff(r, p.cutoff, m))
+
+
+register_mode(QueryMode(
+    "relevancy", "Relevancy (LERF)",
+    "matches = voxels whose relevancy against canonical negative phrases is >= the cut-off",
+    options=("templates", "relevancy_negatives", "temperature", "cutoff"), score_name="relevancy",
+    compute=_relevancy, movable="cutoff", mask_at=_at_cutoff))
+
+
+# ---------------------------------------------------------------------------------- dispatch
+def run(m: LatentMap, params: QueryParams, encoder: TextEncoder, *, force_encoder: bool = False,
+        cache: SegmentationCache | None = None) -> QueryResult:
+    """Run ``params`` on map ``m`` with its mode's registry entry (see the module docstring)."""
+    return get_mode(params.mode).run(m, params, encoder, force_encoder=force_encoder, cache=cache)
+
+
+def run_query(m: LatentMap, text: str, encoder: TextEncoder, *, mode: str = DEFAULT_MODE, templates: str | None = None,
+              threshold: float | None = None, negatives: str | None = None, postprocess_opts=None,
+              relevancy_negatives: Sequence[str] | None = None, temperature: float | None = None,
+              cutoff: float | None = None, force_encoder: bool = False,
+              cache: SegmentationCache | None = None) -> QueryResult:
+    """Keyword form of :func:`run`: builds :class:`QueryParams` (None keeps a default) and runs it."""
+    kw = dict(templates=templates, threshold=threshold, negatives=negatives, postprocess=postprocess_opts,
+              relevancy_negatives=relevancy_negatives, temperature=temperature, cutoff=cutoff)
+    params = QueryParams(text=text, mode=mode, **{k: v for k, v in kw.items() if v is not None})
+    return run(m, params, encoder, force_encoder=force_encoder, cache=cache)
+
+
+def __getattr__(name: str):
+    if name == "MODES":  # computed on access: a mode registered later is listed too
+        return mode_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,133 @@
+"""Open-vocabulary segmentation of a map (methods.md §2.3) and the cache of it.
+
+The predicted labels do not depend on the query when the query is a label name (argmax over L'),
+so a map is segmented once per (encoder, template set) and every label query is a comparison:
+:class:`SegmentationCache`, used by ``lsm eval`` and the dashboard. Free-text queries add
+themselves as a candidate and are segmented on their own.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections import OrderedDict
+from typing import Sequence
+
+import numpy as np
+
+from ..encoders import TextEncoder, check_compatible, check_texts, embed_texts
+from ..labels import UNLABELED, VOID
+from ..latent_map import LatentMap
+from .registry import QueryResult
+
+SCORE_NAME = "cos(q) - max cos(other labels)"
+
+
+def label_candidates(m: LatentMap) -> tuple[list[int], list[str]]:
+    """Ids and raw names of the label set without void/unlabeled (L' of methods.md §2.3)."""
+    ls = m.label_set
+    ids = ls.query_ids
+    return ids, [ls.names[i] for i in ids]
+
+
+def label_of(m: LatentMap, text: str) -> int | None:
+    """The id of ``text`` in L' when it is a label name there, else None (free text)."""
+    lab = m.label_set.find(text)
+    return None if lab is None or lab in (VOID, UNLABELED) else lab
+
+
+def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extra: Sequence[str] = (),
+            force_encoder: bool = False, return_scores: bool = False):
+    """Predicted label id per voxel: argmax over L' (plus ``extra`` free texts, ids -2, -3, ...).
+
+    One GEMM for all candidates; the per-voxel norm does not change an argmax, so raw features
+    are used directly. Zero feature vectors get -1 (no prediction).
+    Returns ``pred`` (N,) int16, or ``(pred, cos)`` with cos (N, K) float32 if ``return_scores``.
+    """
+    check_compatible(m.meta.encoder, m.dim, encoder, force=force_encoder, map_name=str(m.path or m.name))
+    ids, names = label_candidates(m)
+    texts = names + list(extra)
+    cand_ids = np.array(ids + [-2 - k for k in range(len(extra))], dtype=np.int16)
+    t = embed_texts(encoder, texts, templates)
+    d = m.dot(t.T)
+    pred = cand_ids[np.argmax(d, axis=1)]
+    pred[m.norms == 0] = -1
+    if return_scores:
+        return pred, d * m.inv_norms[:, None]
+    return pred
+
+
+class _Entry:
+    """One map's segmentation: predictions, cosines, and (on the first query) the best two
+    cosines of every voxel, so a query's score is one comparison per voxel."""
+
+    def __init__(self, m: LatentMap, pred: np.ndarray, cos: np.ndarray):
+        self.map_ref = weakref.ref(m)
+        self.pred, self.cos = pred, cos
+        self.top: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.lock = threading.Lock()
+
+    def best_two(self):
+        with self.lock:
+            if self.top is None:
+                top2 = -np.partition(-self.cos, 1, axis=1)[:, :2]  # best and second-best cosine of each voxel
+                self.top = (np.argmax(self.cos, axis=1), top2[:, 0].copy(), top2[:, 1].copy())
+            return self.top
+
+
+class SegmentationCache:
+    """Thread-safe LRU of map segmentations keyed by (map, encoder id, template set).
+
+    :meth:`query` answers a label-name query in segmentation mode from the cached segmentation
+    (the same result as running the mode: same ``segment`` call, same scores) and returns None
+    for free text; :meth:`predicted` gives the predicted label of every voxel. A map is held by
+    a weak reference: a map that is gone is never mistaken for a new one at the same address.
+    """
+
+    def __init__(self, max_entries: int = 4):
+        self.max_entries = max(1, int(max_entries))
+        self._entries: OrderedDict[tuple, _Entry] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+
+    def _entry(self, m: LatentMap, encoder: TextEncoder, templates: str) -> _Entry:
+        key = (id(m), encoder.id, templates)
+        with self._lock:
+            hit = self._entries.get(key)
+            if hit is not None and hit.map_ref() is m:
+                self._entries.move_to_end(key)
+                return hit
+        # the encoder's id is the caller's check (a mode checks it); the dimension is checked here
+        pred, cos = segment(m, encoder, templates=templates, force_encoder=True, return_scores=True)
+        entry = _Entry(m, pred, cos)
+        with self._lock:
+            self._entries[key] = entry
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+        return entry
+
+    def predicted(self, m: LatentMap, encoder: TextEncoder, templates: str = "none") -> np.ndarray:
+        """(N,) int16 predicted label id of every voxel (-1: zero feature vector)."""
+        return self._entry(m, encoder, templates).pred
+
+    def query(self, m: LatentMap, text: str, encoder: TextEncoder, templates: str = "none") -> QueryResult | None:
+        """The segmentation-mode result of a label-name query, or None when ``text`` is free text."""
+        (text,) = check_texts([text])
+        lab = label_of(m, text)
+        if lab is None:
+            return None
+        entry = self._entry(m, encoder, templates)
+        arg1, best1, best2 = entry.best_two()
+        col = label_candidates(m)[0].index(lab)
+        others = np.where(arg1 == col, best2, best1)
+        s = (entry.cos[:, col] - others).astype(np.float32)
+        return QueryResult(text, "segmentation", s, entry.pred == lab, SCORE_NAME, predicted=entry.pred,
+                           options={"templates": templates})
