@@ -9,15 +9,16 @@ import argparse
 
 from app.progress import progress_bar
 from backend.errors import LSMError
-
-MODES = ("threshold", "vlmaps", "segmentation", "relevancy")
+from backend.evaluation import PRESETS, QUERY_SETS, EvalOptions
+from backend.query import mode_names, option
 
 
 def _modes(text: str) -> tuple[str, ...]:
     modes = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
-    bad = [m for m in modes if m not in MODES]
+    known = mode_names()
+    bad = [m for m in modes if m not in known]
     if bad or not modes:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {', '.join(MODES)}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {', '.join(known)}, got {text!r}")
     return modes
 
 
@@ -54,19 +55,20 @@ def register(sub) -> None:
                     "summary.json, report.html and figures/*.png|svg into --out. See docs/methods.md.")
     p.add_argument("maps", nargs="+", metavar="MAPS_OR_DIRS", help=".lsm.h5 maps or folders of them")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--modes", type=_modes, default=None,
-                   help="comma-separated query modes (default: segmentation,vlmaps,threshold)")
+    p.add_argument("--modes", type=_modes, default=None, metavar="A,B",
+                   help=f"comma-separated query modes, some of {','.join(mode_names())} "
+                        f"(default: {','.join(EvalOptions().modes)})")
     p.add_argument("--queries", default=None,
                    help="'mpcat40' (default: the 40 labels), 'mpcat40+void' (42, as the reference preset) or a "
                         "file with one query per line, 'text' or 'text: label, label'")
-    p.add_argument("--templates", choices=["none", "openscene", "vlmaps"], default=None,
+    p.add_argument("--templates", choices=option("templates").choices, default=None,
                    help="prompt template set (default: none; the reference preset uses vlmaps for vlmaps mode)")
     p.add_argument("--subsample", type=_subsample, default=False,
                    help="per-label subsample ratio for distinctness, or 'none' (default 0.1; reference: none)")
     p.add_argument("--seed", type=int, default=None, help="seed of the subsampling (default 0)")
     p.add_argument("--resolutions", type=_resolutions, default=None,
                    help="cell sizes of the resolution sweep in metres (default 0.05,0.1,0.2)")
-    p.add_argument("--preset", choices=["paper", "reference"], default="paper",
+    p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="paper (default) or reference: the authors' released code (methods.md §8)")
     p.add_argument("--encoder", default=None, help="text encoder id (default: each map's recorded encoder)")
     p.add_argument("--force-encoder", action="store_true",
@@ -93,7 +95,7 @@ def run(args) -> int:
     paths = find_maps(args.maps)
     maps = [read_map(p, mmap=True) for p in paths]
     queries = args.queries
-    if queries is not None and queries not in ("mpcat40", "mpcat40+void"):
+    if queries is not None and queries not in QUERY_SETS:
         queries = load_queries(args.queries, maps[0].label_set if maps else mpcat40())
     if not args.no_figures and find_browser() is None:
         raise LSMError("no Chromium found to render the PNG/SVG figures; install chromium, set BROWSER_PATH, "
