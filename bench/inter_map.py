@@ -30,7 +30,7 @@ import scipy.linalg as sl
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from backend.metrics import all_pairs_w2, fit_gaussian  # noqa: E402
-from backend.metrics.distinctness import torch_threads  # noqa: E402
+from backend.threads import torch_threads  # noqa: E402
 
 
 def make_sizes(rng, n_sets: int, median: float = 300, sigma: float = 1.4, lo: int = 10, hi: int = 20000):

@@ -28,7 +28,7 @@ from backend import LatentMap, MapMeta, products
 from backend.encoders import TableEncoder
 from backend.io import write_map
 from backend.labels import mpcat40
-from backend.query import PostProcess, run_query, segment
+from backend.query import PostProcess, QueryParams, run, segment
 
 
 def timeit(fns: dict, repeat=9) -> dict:
@@ -97,9 +97,8 @@ def main() -> None:
 
         view = feats.view(np.float32)
         tv = torch.from_numpy(view)
-        pp = PostProcess(where="none")
-        t = timeit({"np": lambda: view.sum(), "torch": lambda: tv.sum(),
-                    "vlmaps": lambda: run_query(m, "sofa", enc, mode="vlmaps", postprocess_opts=pp)})
+        q = QueryParams("sofa", mode="vlmaps", postprocess=PostProcess(where="none"))
+        t = timeit({"np": lambda: view.sum(), "torch": lambda: tv.sum(), "vlmaps": lambda: run(m, q, enc)})
         t_np, t_torch, t_vl = t["np"], t["torch"], t["vlmaps"]
         t_read = min(t_np, t_torch)
         print(f"read once (sum of the bytes as float32): numpy {t_np * 1e3:.1f} ms, torch {t_torch * 1e3:.1f} ms "

@@ -27,20 +27,20 @@ from the singular values of C directly, so the result is accurate to a few ulps 
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
 
 from ..errors import Cancelled, LSMError
 from ..labels import UNLABELED, VOID
+from ..progress import Progress
+from ..threads import single_thread_worker, torch_threads
 
-Progress = Callable[[float, str], object] | None
 CHUNK = 8192
 EPS = float(np.finfo(np.float64).eps)
 
@@ -325,21 +325,6 @@ def w2_samples(X1, X2, *, mean_term: str = "squared") -> float:
     return w2_fitted(fit_gaussian(X1), fit_gaussian(X2), mean_term=mean_term)
 
 
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Run torch with ``n`` intra-op threads inside the block (restored after).
-
-    Parallel work here uses Python threads with one torch thread each: LAPACK calls with several
-    OpenMP threads slow down badly when the cores are shared with other processes.
-    """
-    old = torch.get_num_threads()
-    try:
-        torch.set_num_threads(max(1, n))
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: str = "squared", jobs: int = 1,
                  progress: Progress = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Squared W2 for every unordered pair (i < j) of fits with different ``groups`` (e.g. maps).
@@ -348,7 +333,7 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
     one GEMM of F_i^T against the factors of all its partners, then one small symmetric
     eigenproblem per pair; ``jobs`` threads share the sets (torch releases the GIL).
     ``progress(fraction, message)`` is called as sets finish; returning False cancels.
-    Runs with one torch thread per job (see :func:`torch_threads`).
+    Runs with one torch thread per job (see :func:`backend.threads.torch_threads`).
     """
     _check_mean_term(mean_term)
     n = len(fits)
@@ -428,7 +413,7 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
         # each worker sets its own OpenMP thread count: the setting is per thread, and a worker left
         # at the default runs every LAPACK call on all cores at once (3x slower on 2 shared cores)
         with torch_threads(1), ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="lsm-w2",
-                                                  initializer=torch.set_num_threads, initargs=(1,)) as ex:
+                                                  initializer=single_thread_worker) as ex:
             futs = [ex.submit(do_set, i) for i in order]
             try:
                 for f in futs:
