@@ -1,0 +1,139 @@
+/* Follow mode: this tab shows another session (a presenter) live and read-only.
+
+"Follow…" lists the other open sessions (GET /api/sessions); picking one posts
+/api/session/follow. While following, the server answers this session's GET routes with the
+presenter's state, its viewer clients show the presenter's scene and camera, and its event stream
+carries the presenter's `query` events: on each one the page re-reads the state and redraws.
+Every control that would change the session is disabled; "stop" returns to the tab's own session.
+*/
+
+import { api, SID } from "./api.js";
+import { UI, adoptParams, emit, updateHash } from "./store.js";
+import { showValues } from "./query.js";
+import { renderCut, showPickers } from "./view.js";
+import { renderLegend } from "./legend.js";
+import { $, $$, esc, toast } from "./util.js";
+
+/** Disable (or re-enable) every control outside the read-only-safe ones (.ro-ok, data-ro-ok). */
+function setReadOnly(on) {
+  document.body.classList.toggle("following", on);
+  for (const el of $$("input, select, button, textarea")) {
+    if (el.closest(".ro-ok") || el.hasAttribute("data-ro-ok")) continue;
+    if (on) { if (!el.disabled) { el.disabled = true; el.dataset.roDisabled = "1"; } }
+    else if (el.dataset.roDisabled) { el.disabled = false; delete el.dataset.roDisabled; }
+  }
+}
+
+function showBanner() {
+  const f = UI.following;
+  $("#follow-banner").classList.toggle("hidden", !f);
+  $("#follow-label").textContent = f ? f.label || f.id : "";
+  $("#follow-btn").textContent = f ? "Following" : "Follow…";
+  $("#follow-btn").classList.toggle("on", !!f);
+}
+
+const presenterOf = (d) => {
+  const p = d && (d.presenter !== undefined ? d.presenter : d.following);
+  return p && typeof p === "object" ? p.id : p || null;
+};
+
+let syncing = false, again = false;
+
+/** Re-read the state the server shows this tab (the presenter's while following) and redraw. */
+export async function syncFromServer() {
+  if (syncing) { again = true; return; }
+  syncing = true;
+  try {
+    const [sess, q, list] = await Promise.all([api("GET", "/api/session"), api("GET", "/api/query"),
+      UI.following ? api("GET", "/api/sessions").catch(() => null) : null]);
+    if (UI.following && list) {
+      const p = (list.sessions || []).find((s) => s.id === UI.following.id);
+      if (p && p.label) UI.following.label = p.label;
+      showBanner();
+    }
+    adoptParams(sess.query, sess.gt);
+    if (sess.main_id && UI.mapsById[sess.main_id]) UI.mainId = sess.main_id;
+    UI.compareId = sess.compare_id && UI.mapsById[sess.compare_id] ? sess.compare_id : null;
+    if (sess.camera) UI.camera = sess.camera;
+    showValues(); showPickers();
+    if (sess.cut) renderCut(sess.cut);
+    emit("result", { result: q, legend: false });
+    renderLegend(q.legend || null);
+    updateHash();
+  } catch (e) { toast("Could not read the session: " + e.message); }
+  finally {
+    syncing = false;
+    if (again) { again = false; syncFromServer(); }
+  }
+}
+
+/** Follow session `id` (read-only); `label` is what the banner shows. */
+export async function startFollowing(id, label) {
+  if (!id || id === SID) return;
+  try { await api("POST", "/api/session/follow", { presenter: id }); }
+  catch (e) { toast("Could not follow that session: " + e.message); return; }
+  UI.following = { id, label: label || id };
+  setReadOnly(true); showBanner();
+  emit("follow", UI.following);
+  await syncFromServer();
+}
+
+/** Stop following: the tab shows its own session again. */
+export async function stopFollowing() {
+  try { await api("POST", "/api/session/follow", { presenter: null }); }
+  catch (e) { toast(e.message); return; }
+  leave();
+  await syncFromServer();
+}
+
+function leave() {
+  UI.following = null;
+  setReadOnly(false); showBanner();
+  emit("follow", null);
+}
+
+/** A `query` event: while following it is the presenter's, so redraw from the server. */
+export function onQueryEvent() { if (UI.following) syncFromServer(); }
+
+/** A `follow` event: the server changed what this session follows (e.g. the presenter closed). */
+export function onFollowEvent(d) {
+  const p = presenterOf(d);
+  if (!p && UI.following) { toast("Stopped following: the presenter's session ended"); leave(); syncFromServer(); }
+  else if (p && (!UI.following || UI.following.id !== p)) {
+    UI.following = { id: p, label: (d && d.label) || p }; setReadOnly(true); showBanner(); syncFromServer();
+  }
+}
+
+async function openMenu() {
+  const menu = $("#follow-menu");
+  menu.innerHTML = '<div class="hint">loading sessions…</div>';
+  menu.classList.remove("hidden"); $("#follow-btn").setAttribute("aria-expanded", "true");
+  let list;
+  try { list = (await api("GET", "/api/sessions")).sessions || []; }
+  catch (e) { menu.innerHTML = `<div class="hint">${esc(e.message)}</div>`; return; }
+  const others = list.filter((s) => s.id !== SID);
+  let html = others.length ? "" : '<div class="hint">No other open tab to follow.</div>';
+  for (const s of others) {
+    html += `<button type="button" role="menuitem" data-sid="${esc(s.id)}" title="session ${esc(s.id)}">
+      <b>${esc(s.label || s.id)}</b><span class="sub">${s.viewer_clients || 0} view(s) · idle ${Math.round(s.idle_s || 0)} s</span></button>`;
+  }
+  if (UI.following) html += '<button type="button" role="menuitem" data-stop="1"><b>stop following</b></button>';
+  menu.innerHTML = html;
+  for (const b of $$("button[data-sid]", menu)) b.addEventListener("click", () => {
+    closeMenu(); startFollowing(b.dataset.sid, b.querySelector("b").textContent);
+  });
+  const stop = $("button[data-stop]", menu);
+  if (stop) stop.addEventListener("click", () => { closeMenu(); stopFollowing(); });
+}
+
+function closeMenu() { $("#follow-menu").classList.add("hidden"); $("#follow-btn").setAttribute("aria-expanded", "false"); }
+
+export function bindFollow() {
+  $("#follow-btn").addEventListener("click", (e) => {
+    e.stopPropagation();
+    if ($("#follow-menu").classList.contains("hidden")) openMenu(); else closeMenu();
+  });
+  document.addEventListener("click", (e) => { if (!e.target.closest(".follow-box")) closeMenu(); });
+  document.addEventListener("keydown", (e) => { if (e.key === "Escape") closeMenu(); });
+  $("#follow-stop").addEventListener("click", stopFollowing);
+}

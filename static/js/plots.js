@@ -1,0 +1,90 @@
+/* The query's charts: precision-recall curve of the cosine score and the similarity histogram
+split GT+ / GT-; the PNG/SVG buttons of every chart and the plot style the other charts share. */
+
+import { api } from "./api.js";
+import { UI } from "./store.js";
+import { $, $$, debounce, esc, fmt, toast } from "./util.js";
+
+export const PLOT_CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["lasso2d", "select2d", "toImage"] };
+export const FONT = { family: getComputedStyle(document.documentElement).getPropertyValue("--font"), size: 11, color: "#1f2933" };
+const ORANGE = "#ff7f0e", BLUE = "#1f77b4";
+
+export function emptyPlot(id, text) {
+  const el = $("#" + id);
+  if (window.Plotly) Plotly.purge(el);
+  el.innerHTML = `<div class="empty">${esc(text)}</div>`;
+}
+
+function baseLayout(extra) {
+  return Object.assign({ font: FONT, margin: { l: 46, r: 10, t: 10, b: 38 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff",
+    legend: { orientation: "h", y: -0.22, x: 0, font: { size: 10 } }, hoverlabel: { font: { size: 11 } } }, extra || {});
+}
+
+let panelsId = 0;
+
+/** Fetch and draw the PR curve and the histogram of the current query (main map). */
+export async function loadPanels() {
+  if (!window.Plotly) return;
+  const id = ++panelsId;
+  if (!UI.lastQuery) { for (const p of ["pr-plot", "hist-plot"]) if ($("#" + p).data) emptyPlot(p, "Run a query first."); return; }
+  let p;
+  try { p = await api("GET", "/api/panels?slot=0"); } catch (e) { return; }
+  if (id !== panelsId) return;
+  if (p.pr && p.pr.precision.length) {
+    const pr = p.pr;
+    const traces = [{ x: pr.recall, y: pr.precision, mode: "lines", name: `cosine (AP ${fmt(pr.ap)})`, line: { color: BLUE, width: 2, shape: "hv" },
+      customdata: pr.thresholds, hovertemplate: "t = %{customdata:.3f}<br>R %{x:.3f} · P %{y:.3f}<extra></extra>" }];
+    traces.push({ x: [pr.best_recall], y: [pr.best_precision], mode: "markers", name: `F1-optimal t = ${fmt(pr.best_threshold)} (F1 ${fmt(pr.best_f1)})`,
+      marker: { color: "#2ca02c", size: 10, symbol: "star" }, hovertemplate: "F1-optimal threshold %{text}<extra></extra>", text: [fmt(pr.best_threshold)] });
+    if (p.otsu_point && p.otsu_point.recall != null) traces.push({ x: [p.otsu_point.recall], y: [p.otsu_point.precision], mode: "markers",
+      name: `Otsu t = ${fmt(p.otsu)}`, marker: { color: "#9467bd", size: 9, symbol: "diamond" }, hovertemplate: "Otsu threshold<extra></extra>" });
+    if (p.current && p.current.recall != null) traces.push({ x: [p.current.recall], y: [p.current.precision], mode: "markers",
+      name: p.current.threshold != null ? `current τ = ${fmt(p.current.threshold)}` : `current ${p.mode} mask`,
+      marker: { color: ORANGE, size: 11, line: { color: "#000", width: 1 } }, hovertemplate: "current mask<br>R %{x:.3f} · P %{y:.3f}<extra></extra>" });
+    if (!$("#pr-plot").data) $("#pr-plot").innerHTML = "";
+    Plotly.react("pr-plot", traces, baseLayout({ xaxis: { title: { text: "recall", standoff: 4 }, range: [0, 1.02] },
+      yaxis: { title: { text: "precision", standoff: 4 }, range: [0, 1.02] }, margin: { l: 46, r: 10, t: 6, b: 38 },
+      legend: { orientation: "v", x: 0.99, xanchor: "right", y: 0.99, bgcolor: "rgba(255,255,255,.8)", font: { size: 10 } } }), PLOT_CFG);
+  } else emptyPlot("pr-plot", "The PR curve needs a ground truth: use a label name as the query or pick labels.");
+  const h = p.hist, centres = h.edges.slice(0, -1).map((e, i) => (e + h.edges[i + 1]) / 2);
+  const width = h.edges[1] - h.edges[0];
+  const tr = [];
+  if (h.pos) {
+    tr.push({ x: centres, y: h.neg, type: "bar", name: "GT−", marker: { color: BLUE }, opacity: 0.65, width, hovertemplate: "cos %{x:.3f}: %{y} GT− voxels<extra></extra>" });
+    tr.push({ x: centres, y: h.pos, type: "bar", name: "GT+", marker: { color: ORANGE }, opacity: 0.75, width, hovertemplate: "cos %{x:.3f}: %{y} GT+ voxels<extra></extra>" });
+  } else tr.push({ x: centres, y: h.all, type: "bar", name: "all voxels", marker: { color: "#7f7f7f" }, width });
+  const shapes = [], ann = [];
+  const vline = (x, color, text, dash) => {
+    if (x == null) return;
+    shapes.push({ type: "line", x0: x, x1: x, yref: "paper", y0: 0, y1: 1, line: { color, width: 1.5, dash } });
+    ann.push({ x, yref: "paper", y: 1, text, showarrow: false, font: { size: 10, color }, xanchor: "left", yanchor: "top" });
+  };
+  // the server gives the current threshold only when the mask is a cut of this (cosine) axis
+  if (p.current && p.current.threshold != null) vline(p.current.threshold, "#000", " τ", "solid");
+  if (p.pr) vline(p.pr.best_threshold, "#2ca02c", " F1*", "dash");
+  vline(p.otsu, "#9467bd", " Otsu", "dot");
+  if (!$("#hist-plot").data) $("#hist-plot").innerHTML = "";
+  Plotly.react("hist-plot", tr, baseLayout({ barmode: "overlay", bargap: 0, shapes, annotations: ann,
+    xaxis: { title: { text: "cosine similarity to the query", standoff: 4 } }, yaxis: { title: { text: "voxels", standoff: 4 }, type: "log" } }), PLOT_CFG);
+}
+
+export const loadPanelsSoon = debounce(loadPanels, 250);
+
+function downloadPlot(id, format) {
+  const el = $("#" + id);
+  if (!el || !el.data) { toast("Nothing to download yet"); return; }
+  const q = UI.lastQuery && UI.lastQuery.query ? "_" + UI.lastQuery.query.text.replace(/[^A-Za-z0-9]+/g, "-") : "";
+  Plotly.downloadImage(el, { format, filename: `${id.replace("-plot", "")}${q}`, width: el.clientWidth * 2 > 600 ? 900 : 600, height: 500 });
+}
+
+/** PNG and SVG buttons in the corner of every chart. */
+export function bindPlotTools() {
+  $$(".plot-tools").forEach((el) => {
+    el.classList.add("ro-ok");
+    const id = el.dataset.plot;
+    for (const f of ["png", "svg"]) {
+      const btn = document.createElement("button"); btn.textContent = f.toUpperCase(); btn.title = `Download this chart as ${f.toUpperCase()}`;
+      btn.addEventListener("click", () => downloadPlot(id, f)); el.appendChild(btn);
+    }
+  });
+}

@@ -1,0 +1,28 @@
+/* Small DOM and formatting helpers shared by every panel module (no state here). */
+
+export const $ = (sel, root = document) => root.querySelector(sel);
+export const $$ = (sel, root = document) => Array.from(root.querySelectorAll(sel));
+
+export const fmt = (v, d = 3) => (v === null || v === undefined || Number.isNaN(v)) ? "–" : Number(v).toFixed(d);
+export const fmtInt = (v) => (v === null || v === undefined) ? "–" : Number(v).toLocaleString("en-US");
+export const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+export const readable = (name) => String(name).replace(/_/g, " ");
+
+export function debounce(fn, ms) {
+  let t;
+  return (...a) => { clearTimeout(t); t = setTimeout(() => fn(...a), ms); };
+}
+
+let toastTimer = null;
+/** A message in the corner: errors stay 7 s, confirmations (ok) 2.5 s. */
+export function toast(msg, ok = false) {
+  const t = $("#toast");
+  t.textContent = msg; t.classList.toggle("ok", ok); t.classList.remove("hidden");
+  clearTimeout(toastTimer); toastTimer = setTimeout(() => t.classList.add("hidden"), ok ? 2500 : 7000);
+}
+
+/** The spinner over the 3D view while the server works. */
+export function busy(on, text = "working…") {
+  $("#busy").classList.toggle("hidden", !on);
+  $("#busy-text").textContent = text;
+}
