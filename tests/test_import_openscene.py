@@ -18,7 +18,7 @@ import torch
 from app.cli import main
 from backend.errors import LSMError
 from backend.io import read_map
-from backend.io.openscene import NYU40_TO_MPCAT40, convert_labels, import_openscene
+from backend.io.importers.openscene import NYU40_TO_MPCAT40, convert_labels, import_openscene
 from backend.io.torchsafe import safe_torch_load
 from backend.labels import mpcat40
 

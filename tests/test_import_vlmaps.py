@@ -9,7 +9,7 @@ import pytest
 from app.cli import main
 from backend.errors import LSMError
 from backend.io import read_map
-from backend.io.vlmaps import import_vlmaps, label_role
+from backend.io.importers.vlmaps import import_vlmaps, label_role
 
 try:
     from tests import _files as F
@@ -298,3 +298,41 @@ def test_cli_help(capsys):
             main(argv)
         assert e.value.code == 0
     assert "--gt" in capsys.readouterr().out
+
+
+def test_import_subcommands_are_generated_from_the_registry(tmp_path, monkeypatch, capsys):
+    """A new format is one registered Importer: `lsm import <name>` exists with its parameters as flags."""
+    from app.cli import build_parser
+    from backend.io.importers import IMPORTERS, Importer, Param
+    from backend.latent_map import LatentMap, MapMeta
+
+    for imp in IMPORTERS.values():  # the shipped formats: every parameter arrives under its keyword
+        argv = ["import", imp.name] + ["x" for p in imp.params if p.positional]
+        groups = {p.group: p for p in imp.params if p.group}  # one alternative of each group
+        argv += [a for p in groups.values() for a in (p.flags[0], "y")] + ["-o", "o.lsm.h5"]
+        args = build_parser().parse_args(argv)
+        assert args.format == imp.name and {p.name for p in imp.params} <= set(vars(args))
+        assert all(getattr(args, p.name) == p.default for p in imp.params if not p.positional and not p.group)
+    calls = []
+
+    def import_grid(path, *, size: float = 1.0, method: str = "grid", progress=None):
+        calls.append((path, size, method))
+        progress(0.5, "half")
+        idx = np.stack(np.unravel_index(np.arange(8), (2, 2, 2)), 1)
+        return LatentMap(idx, np.eye(8, 4, dtype=np.float32) + 1, size, meta=MapMeta(method=method, encoder="x"))
+
+    grid = Importer(name="grid", title="Grid", function=import_grid, help="a test grid", description="Test.",
+                    params=(Param("path", "path", "input", metavar="IN"),
+                            Param("size", "float", "cell size", flags=("--size",), default=1.0),
+                            Param("method", "choice", "method", flags=("--method",), default="grid",
+                                  choices=("grid", "other"))))
+    monkeypatch.setitem(IMPORTERS, "grid", grid)
+    out = tmp_path / "g.lsm.h5"
+    assert main(["import", "grid", "in.txt", "--size", "0.25", "--method", "other", "-o", str(out)]) == 0
+    assert calls == [("in.txt", 0.25, "other")]
+    m = read_map(out)
+    assert m.n == 8 and m.cell_size == 0.25 and m.meta.method == "other"
+    assert "wrote" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["import", "grid", "in.txt", "--method", "nope", "-o", str(out)])
+    assert "invalid choice: 'nope'" in capsys.readouterr().err

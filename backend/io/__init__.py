@@ -1,16 +1,16 @@
-"""Map I/O: the native format and importers for VLMaps and OpenScene outputs."""
+"""Map I/O: the native format (``native``) and the importers of other formats (``importers``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from ..errors import LSMError
+from .importers import IMPORTERS, get_importer, import_openscene, import_vlmaps
 from .native import SUFFIX, MapHeader, read_header, read_map, write_map
-from .openscene import import_openscene  # noqa: F401
-from .torchsafe import safe_torch_load  # noqa: F401
-from .vlmaps import import_vlmaps  # noqa: F401
+from .torchsafe import safe_torch_load
 
-__all__ = ["read_map", "read_header", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX"]
+__all__ = ["read_map", "read_header", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX",
+           "IMPORTERS", "get_importer", "import_openscene", "import_vlmaps", "safe_torch_load"]
 
 
 def load_map(path: str | Path, *, mmap: bool = False):

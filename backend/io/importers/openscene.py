@@ -9,23 +9,26 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
 
-from ..errors import Cancelled, LSMError
-from ..labels import mpcat40
-from ..latent_map import LatentMap, MapMeta
-from .torchsafe import safe_torch_load
+from ...encoders import default_encoder_id
+from ...errors import LSMError
+from ...labels import mpcat40
+from ...latent_map import LatentMap, MapMeta
+from ...progress import Progress, tick
+from ...voxels import BLOCK_ROWS, GroupSums, bin_points, majority, mean_rgb
+from ..torchsafe import safe_torch_load
+from .base import Importer, Param, encoder_param, method_param
 
-__all__ = ["import_openscene", "convert_labels", "LABEL_CONVENTIONS", "NYU40_TO_MPCAT40", "DEFAULT_CELL_SIZE"]
+__all__ = ["import_openscene", "convert_labels", "LABEL_CONVENTIONS", "NYU40_TO_MPCAT40", "DEFAULT_CELL_SIZE",
+           "IMPORTER"]
 
 DEFAULT_CELL_SIZE = 0.02
 LABEL_CONVENTIONS = ("mpcat40-1", "mpcat40", "nyu40")
 VOID_LABEL = 255
-_ENCODER_BY_DIM = {512: "clip:ViT-B-32", 768: "clip:ViT-L-14-336"}
-_CHUNK = 32768  # feature rows per accumulation step
 
 # NYUv2 40-class id -> mpcat40 name. From the nyu40 column of Matterport3D's mpcat40.tsv, which
 # lists for each mpcat40 class the nyu40 classes it contains; nyu40 "bookshelf" is not in that column
@@ -39,13 +42,6 @@ _NYU40_NAMES = {
     34: "sink", 35: "lighting", 36: "bathtub", 37: "objects", 38: "misc", 39: "furniture", 40: "objects",
 }
 NYU40_TO_MPCAT40 = np.array([0] + [mpcat40().id_of(_NYU40_NAMES[i]) for i in range(1, 41)], dtype=np.int16)
-
-Progress = Callable[[float, str], object] | None
-
-
-def _tick(progress: Progress, fraction: float, message: str) -> None:
-    if progress is not None and progress(fraction, message) is False:
-        raise Cancelled()
 
 
 # ---------------------------------------------------------------------------------------- labels
@@ -211,46 +207,17 @@ def _load_fused(region: _Region, path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------- voxelising
-def _voxelise(coords: np.ndarray, cell_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(voxel of each point (P,), voxel indices (V, 3) int64 from 0, origin (3,) on the cell grid)."""
-    k = np.floor(coords / cell_size).astype(np.int64)
-    base = k.min(axis=0)
-    k -= base
-    dims = k.max(axis=0) + 1
-    if np.any(dims > np.iinfo(np.int32).max) or float(np.prod(dims.astype(np.float64))) > 2.0 ** 62:
-        raise LSMError(f"the points span {dims.tolist()} cells of {cell_size} m; check the coordinates and "
-                       f"the cell size", field="cell_size")
-    key = (k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2]
-    del k
-    uniq, inv = np.unique(key, return_inverse=True)
-    idx = np.stack(np.unravel_index(uniq, tuple(int(d) for d in dims)), axis=1).astype(np.int64)
-    return inv.reshape(-1), idx, base * cell_size
-
-
-def _majority(inv: np.ndarray, labels: np.ndarray, n_vox: int) -> np.ndarray:
-    """Most frequent label per voxel; ties go to the lowest id."""
-    nl = len(mpcat40())
-    u, c = np.unique(inv.astype(np.int64) * nl + labels, return_counts=True)
-    vox, lab = u // nl, u % nl
-    order = np.lexsort((lab, -c, vox))
-    vox, lab = vox[order], lab[order]
-    first = np.r_[True, vox[1:] != vox[:-1]]
-    out = np.zeros(n_vox, dtype=np.int16)
-    out[vox[first]] = lab[first]
-    return out
-
-
 def _accumulate(regions: list[_Region], inv: np.ndarray, n_vox: int, dim: int,
-                progress: Progress) -> tuple[torch.Tensor, np.ndarray]:
-    """Per-voxel feature sums (V, D) float32 and counts of points with a (nonzero, finite) feature."""
-    sums = torch.zeros((n_vox, dim), dtype=torch.float32)
+                progress: Progress) -> tuple[GroupSums, np.ndarray]:
+    """Per-voxel float32 feature sums and the counts of points with a (nonzero, finite) feature."""
+    sums = GroupSums(n_vox, dim)
     featured = np.zeros(inv.shape[0], dtype=bool)
     total = sum(int(r.pick.size if r.pick is not None else r.feat.shape[0]) for r in regions)
     done, offset = 0, 0
     for r in regions:
         m = int(r.pick.size if r.pick is not None else r.feat.shape[0])
-        for s in range(0, m, _CHUNK):
-            e = min(m, s + _CHUNK)
+        for s in range(0, m, BLOCK_ROWS):
+            e = min(m, s + BLOCK_ROWS)
             block = r.feat[r.pick[s:e]] if r.pick is not None else np.array(r.feat[s:e])  # memmap -> memory
             chunk = torch.from_numpy(block).float()  # torch converts float16 faster than numpy
             norms = torch.linalg.vector_norm(chunk, dim=1)
@@ -261,28 +228,12 @@ def _accumulate(regions: list[_Region], inv: np.ndarray, n_vox: int, dim: int,
                 raise LSMError(f"row {row} contains NaN or Inf", path=r.feat_path,
                                field="feat" if r.point_of is not None else "features")
             points = (r.point_of[s:e] if r.point_of is not None else np.arange(s, e)) + offset
-            vox = torch.from_numpy(inv[points])
-            sums.index_add_(0, vox, chunk)  # zero rows add nothing
+            sums.add(inv[points], chunk)  # zero rows add nothing
             featured[points[(norms > 0).numpy()]] = True
             done += e - s
-            _tick(progress, 0.35 + 0.55 * done / max(1, total), "averaging features")
+            tick(progress, 0.35 + 0.55 * done / max(1, total), "averaging features")
         offset += r.n
     return sums, np.bincount(inv[featured], minlength=n_vox)
-
-
-def _mean_rows(sums: torch.Tensor, counts: np.ndarray, keep: np.ndarray, dtype) -> np.ndarray:
-    """sums[keep] / counts[keep] as ``dtype``, chunked; float32 reuses the sums' memory."""
-    n_keep = keep.size
-    all_kept = n_keep == sums.shape[0]
-    kept = torch.from_numpy(keep)
-    cnt = torch.from_numpy(counts.astype(np.float32))
-    out = sums if dtype == np.float32 else torch.empty((n_keep, sums.shape[1]), dtype=torch.float16)
-    for s in range(0, n_keep, _CHUNK):
-        e = min(n_keep, s + _CHUNK)
-        # kept[j] >= j: moving rows forward in place never overwrites rows still to be read
-        block = sums[s:e] if all_kept else sums[kept[s:e]]
-        out[s:e] = block.div_(cnt[kept[s:e], None])
-    return out[:n_keep].numpy()
 
 
 def _scene_from_points(paths: Sequence[Path]) -> str:
@@ -300,8 +251,9 @@ def import_openscene(points: Sequence[str | Path], *, features: Sequence[str | P
 
     Each region is a ``.pth`` point cloud plus one feature file, given in the same order: either
     per-point ``.npy`` features (``features``) or fused ``.pt`` files (``fused``), exactly one kind.
-    Points are binned at ``cell_size``: voxel index ``floor(p / cell_size) - min over all points``,
-    origin ``min * cell_size`` (cell boundaries on multiples of the cell size). Per voxel:
+    Points are binned at ``cell_size`` (:func:`backend.voxels.bin_points`): voxel index
+    ``floor(p / cell_size) - min over all points``, origin ``min * cell_size`` (cell boundaries on
+    multiples of the cell size). Per voxel:
 
     - feature: mean of the features of its points that have one (masked-out points and all-zero rows
       have none), accumulated in float32, stored float16 if every input was float16, else float32;
@@ -311,8 +263,9 @@ def import_openscene(points: Sequence[str | Path], *, features: Sequence[str | P
       ``labels`` convention (see :func:`convert_labels`); RGB: the mean of ``(c + 1) * 127.5``.
 
     Args:
-        encoder: id recorded in the map; default by dimension (768: ``clip:ViT-L-14-336``,
-            512: ``clip:ViT-B-32``, otherwise ``unknown``).
+        encoder: id recorded in the map; default by feature dimension
+            (:func:`backend.encoders.default_encoder_id`: 512 ``clip:ViT-B-32``, 768
+            ``clip:ViT-L-14-336``, otherwise ``unknown``).
         progress: optional ``progress(fraction, message)``; returning False cancels.
 
     Raises:
@@ -337,7 +290,7 @@ def import_openscene(points: Sequence[str | Path], *, features: Sequence[str | P
                        field="labels")
     regions: list[_Region] = []
     for k, (pp, fp) in enumerate(zip(points, feat_paths)):
-        _tick(progress, 0.3 * k / len(points), f"reading {pp.name}")
+        tick(progress, 0.3 * k / len(points), f"reading {pp.name}")
         r = _load_points(pp, labels)
         (_load_npy if features is not None else _load_fused)(r, fp)
         regions.append(r)
@@ -351,35 +304,55 @@ def import_openscene(points: Sequence[str | Path], *, features: Sequence[str | P
         missing = regions[with_labels.index(False)].points_path
         raise LSMError("has no labels but other regions do; expected all regions labelled or none",
                        path=missing, field="labels")
-    _tick(progress, 0.3, "voxelising")
+    tick(progress, 0.3, "voxelising")
     coords = np.concatenate([r.coords for r in regions])
-    inv, idx, origin = _voxelise(coords, cell_size)
-    n_vox = idx.shape[0]
+    bins = bin_points(coords, cell_size)
+    inv, n_vox = bins.inverse, bins.n
+    base = bins.cells.min(axis=0)
+    idx, origin = bins.cells - base, base * cell_size  # indices from 0, origin on the cell grid
     sums, counts = _accumulate(regions, inv, n_vox, dim, progress)
     keep = np.flatnonzero(counts > 0)
     if keep.size == 0:
         raise LSMError("no point has a feature (every row is zero or masked out); nothing can be queried",
                        path=feat_paths[0], field="feat" if fused is not None else "features")
     dtype = np.float16 if all(r.feat.dtype == np.float16 for r in regions) else np.float32
-    feats = _mean_rows(sums, counts, keep, dtype)
+    feats = sums.means(counts, keep, dtype)
     del sums
-    npts = np.bincount(inv, minlength=n_vox).astype(np.float64)
-    rgb_all = np.concatenate([r.rgb for r in regions])
-    rgb = np.stack([np.bincount(inv, weights=rgb_all[:, c], minlength=n_vox)[keep] / npts[keep]
-                    for c in range(3)], axis=1)
+    rgb = mean_rgb(inv, np.concatenate([r.rgb for r in regions]), n_vox)[keep]
     lab = None
     if all(with_labels):
-        lab = _majority(inv, np.concatenate([r.labels for r in regions]).astype(np.int64), n_vox)[keep]
+        lab = majority(inv, np.concatenate([r.labels for r in regions]), n_vox)[keep].astype(np.int16)
     if encoder is None:
-        encoder = _ENCODER_BY_DIM.get(dim, "unknown")
+        encoder = default_encoder_id(dim)
     meta = MapMeta(method=method, encoder=encoder, label_set="mpcat40", scene=scene or _scene_from_points(points),
                    sources=tuple(str(p) for pair in zip(points, feat_paths) for p in pair),
                    extra={"importer": "openscene", "feature_files": "npy" if features is not None else "fused",
                           "label_convention": labels, "regions": [p.name for p in points],
                           "n_points": int(coords.shape[0]), "n_points_with_feature": int(counts.sum()),
                           "dropped_voxels_without_feature": int(n_vox - keep.size)})
-    _tick(progress, 0.95, "validating")
-    m = LatentMap(idx[keep], feats, cell_size, origin, lab, None,
-                  np.clip(np.rint(rgb), 0, 255).astype(np.uint8), counts[keep].astype(np.float32), meta)
-    _tick(progress, 1.0, "done")
+    tick(progress, 0.95, "validating")
+    m = LatentMap(idx[keep], feats, cell_size, origin, lab, None, rgb, counts[keep].astype(np.float32), meta)
+    tick(progress, 1.0, "done")
     return m
+
+
+IMPORTER = Importer(
+    name="openscene", title="OpenScene", function=import_openscene,
+    help="OpenScene .pth point clouds with .npy or fused .pt features",
+    description="Import OpenScene regions: one .pth point cloud and one feature file per region, in the same "
+                "order; regions are merged and voxelised.",
+    params=(
+        Param("points", "paths", "region point clouds (coords, colors, labels)", metavar="POINTS.pth"),
+        Param("features", "paths", "per-point features, one file per region", flags=("--features",),
+              metavar="F.npy", group="features"),
+        Param("fused", "paths", "fused 2D features, one file per region", flags=("--fused",), metavar="F.pt",
+              group="features"),
+        Param("cell_size", "float", f"voxel size in metres (default {DEFAULT_CELL_SIZE})", flags=("--cell-size",),
+              default=DEFAULT_CELL_SIZE, metavar="M"),
+        Param("labels", "choice", "label convention of the .pth files (default mpcat40-1: mpcat40 id - 1, "
+                                  "255 = void)", flags=("--labels",), default="mpcat40-1", choices=LABEL_CONVENTIONS),
+        encoder_param(),
+        method_param("openscene"),
+        Param("scene", "str", "scene name (default: the scan id of the first .pth)", flags=("--scene",)),
+    ),
+)

@@ -9,24 +9,23 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import h5py
 import numpy as np
 
-from ..errors import Cancelled, LSMError
-from ..labels import mpcat40
-from ..latent_map import LatentMap, MapMeta
+from ...encoders import default_encoder_id
+from ...errors import LSMError
+from ...labels import mpcat40
+from ...latent_map import LatentMap, MapMeta
+from ...progress import Progress, tick
+from .base import Importer, Param, encoder_param, method_param
 
-__all__ = ["import_vlmaps", "label_role", "DEFAULT_CELL_SIZE"]
+__all__ = ["import_vlmaps", "label_role", "DEFAULT_CELL_SIZE", "IMPORTER"]
 
 DEFAULT_CELL_SIZE = 0.05
-# Encoder ids by feature dimension: LSeg (512) is CLIP ViT-B/32, OpenSeg (768) CLIP ViT-L/14@336px.
-_ENCODER_BY_DIM = {512: "clip:ViT-B-32", 768: "clip:ViT-L-14-336"}
 _BASE_STEMS = {"vlmaps", "vlmaps_cam", "vlmaps-lseg", "vlmaps-openseg"}
 _CAMERA = ("pcd_min", "pcd_max", "cs")
-
-Progress = Callable[[float, str], object] | None
 
 
 # ---------------------------------------------------------------------------------------- naming
@@ -262,11 +261,6 @@ def _to_world(grid: _Grid) -> tuple[np.ndarray, np.ndarray, float | None]:
 
 
 # ---------------------------------------------------------------------------------------- public
-def _tick(progress: Progress, fraction: float, message: str) -> None:
-    if progress is not None and progress(fraction, message) is False:
-        raise Cancelled()
-
-
 def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, *,
                   cell_size: float | None = None, encoder: str | None = None, method: str = "vlmaps",
                   scene: str | None = None, progress: Progress = None) -> LatentMap:
@@ -293,8 +287,9 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
         features_path: the ``.h5df`` file with ``grid_feat``.
         gt_path: optional ground-truth file (e.g. ``vlmaps-lseg-instances.h5df``).
         cell_size: metres; default 0.05, or the file's ``cs`` for the camera variant.
-        encoder: encoder id recorded in the map; default by dimension (512: ``clip:ViT-B-32``,
-            768: ``clip:ViT-L-14-336``, otherwise ``unknown``).
+        encoder: encoder id recorded in the map; default by feature dimension
+            (:func:`backend.encoders.default_encoder_id`: 512 ``clip:ViT-B-32``, 768
+            ``clip:ViT-L-14-336``, otherwise ``unknown``).
         method, scene: recorded in the metadata; scene defaults to the folder above ``vlmap/``.
         progress: optional ``progress(fraction, message)``; returning False cancels.
 
@@ -312,7 +307,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
         raise LSMError(f"{what}: grid_semantic is ground truth only in the base, -postprocessed and "
                        f"-instances files (e.g. vlmaps-lseg-instances.h5df)", path=gpath, field="grid_semantic")
     notes: list[str] = []
-    _tick(progress, 0.0, "reading features")
+    tick(progress, 0.0, "reading features")
     with _open(fpath) as h:
         feats = _read(h, fpath, "grid_feat", kind="float", shape=(None, None), expect="float32 (N, D)")
         n = int(feats.shape[0])
@@ -320,7 +315,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
             raise _err(fpath, "grid_feat", f"expected float32 (N, D) with N, D > 0, got shape {feats.shape}")
         if feats.dtype not in (np.float16, np.float32):
             feats = feats.astype(np.float32)
-        _tick(progress, 0.4, "checking voxels")
+        tick(progress, 0.4, "checking voxels")
         grid = _read_grid(h, fpath, n)
         weights = _read_weight(h, fpath, n)
         rgb = _read_rgb(h, fpath, n)
@@ -336,7 +331,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
                              f"(the file name marks it as {label_role(fpath)})")
         ignored = [k for k in ("grid_region", "mapped_iter_list") if k in h]
     if gpath is not None:
-        _tick(progress, 0.7, "reading ground truth")
+        tick(progress, 0.7, "reading ground truth")
         with _open(gpath) as h:
             gn = _read(h, gpath, "grid_semantic", kind="int", shape=(None,),
                        expect="uint8 (N, 1) mpcat40 ids").shape[0]
@@ -352,7 +347,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
                                 f"leave the cell size out to use the file's")
     cs = file_cs if file_cs is not None else (cell_size if cell_size is not None else DEFAULT_CELL_SIZE)
     if encoder is None:
-        encoder = _ENCODER_BY_DIM.get(int(feats.shape[1]), "unknown")
+        encoder = default_encoder_id(feats.shape[1])
     meta = MapMeta(method=method, encoder=encoder, label_set="mpcat40",
                    scene=scene or _scene_from_path(fpath),
                    sources=tuple(str(p) for p in (fpath, gpath) if p is not None),
@@ -363,7 +358,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
     sources = {"features": (fpath, "grid_feat"), "weights": (fpath, "weight"), "rgb": (fpath, "grid_rgb"),
                "indices": (fpath, "grid_pos"), "labels": (label_src or fpath, "grid_semantic"),
                "instances": (label_src or fpath, "grid_instance")}
-    _tick(progress, 0.9, "validating")
+    tick(progress, 0.9, "validating")
     try:
         m = LatentMap(idx, feats, cs, origin, labels, instances, rgb, weights, meta)
     except LSMError as e:  # re-attribute the model's complaint to the file and dataset it came from
@@ -371,5 +366,23 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
             raise
         path, name = sources[e.field]
         raise _err(path, name, e.detail) from None
-    _tick(progress, 1.0, "done")
+    tick(progress, 1.0, "done")
     return m
+
+
+IMPORTER = Importer(
+    name="vlmaps", title="VLMaps", function=import_vlmaps,
+    help="VLMaps .h5df (upstream, camera variant, the paper's modified files)",
+    description="Import a VLMaps 3D map. Ground truth comes from --gt (a base, -postprocessed or -instances file "
+                "with the same voxels) or from the feature file itself when its name marks it as ground truth.",
+    params=(
+        Param("features_path", "path", "file with grid_feat", metavar="FEATURES.h5df"),
+        Param("gt_path", "path", "ground-truth file, e.g. vlmaps-lseg-instances.h5df", flags=("--gt",),
+              metavar="GT.h5df"),
+        Param("cell_size", "float", f"cell size in metres (default {DEFAULT_CELL_SIZE}, or the file's cs for the "
+                                    f"camera variant)", flags=("--cell-size",), metavar="M"),
+        encoder_param(),
+        method_param("vlmaps"),
+        Param("scene", "str", "scene name (default: the folder above vlmap/)", flags=("--scene",)),
+    ),
+)
