@@ -9,16 +9,28 @@ side is never rounded to float16 and all sums are float32.
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import itertools
+import logging
 import os
+import platform
+import shlex
+import shutil
+import subprocess
+import tempfile
 import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
+from importlib import resources
 from pathlib import Path
+from string import Template
 from typing import Any
 
 import numpy as np
 import torch
+
+from .threads import single_thread_worker
 
 # Rows per chunk when converting features: 4096 x 768 x 4 B = 12 MB of float32 at a time, so reading a
 # map needs little beyond the feature matrix itself.
@@ -30,6 +42,8 @@ CHUNK_ROWS = 4096
 DOT_BLOCK_BYTES = 1 << 20
 # Float32 features are multiplied in place (no conversion); blocks only balance the threads.
 DOT_BLOCK_BYTES_F32 = 4 << 20
+
+log = logging.getLogger(__name__)
 
 _POOL: ThreadPoolExecutor | None = None
 _NWORKERS = 0  # 0: not started yet
@@ -43,7 +57,7 @@ def _init_worker() -> None:
     # sets this thread's OpenMP and MKL thread counts (and a process default that _pool() restores);
     # get_num_threads() first runs torch's once-per-thread initialisation, which would undo it later.
     torch.get_num_threads()
-    torch.set_num_threads(1)
+    single_thread_worker()
     _TLS.buffers = {}
 
 
@@ -253,238 +267,15 @@ NATIVE_MAX_K = 8
 # Input bytes per block of the native kernels (only balances the workers).
 NATIVE_BLOCK_BYTES = 2 << 20
 
-_NATIVE_SRC = r"""
-#include <immintrin.h>
-#include <stdint.h>
-
-#define PF 4096 /* bytes ahead to prefetch */
-
-int lsm_level(void) {
-    __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx512f")) return 2;
-    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return 1; /* every AVX2 CPU has F16C */
-    return 0;
-}
-
-#define T512 __attribute__((target("avx512f,f16c,fma")))
-#define T256 __attribute__((target("avx2,f16c,fma")))
-
-T512 static inline __m512 ldh_512(const uint16_t *p) { return _mm512_cvtph_ps(_mm256_loadu_si256((const __m256i *)p)); }
-T512 static inline __m512 ldf_512(const float *p) { return _mm512_loadu_ps(p); }
-T512 static inline void stf_512(float *p, __m512 x) { _mm512_storeu_ps(p, x); }
-T512 static inline __m512 fma_512(__m512 a, __m512 b, __m512 c) { return _mm512_fmadd_ps(a, b, c); }
-T512 static inline __m512 add_512(__m512 a, __m512 b) { return _mm512_add_ps(a, b); }
-T512 static inline __m512 zero_512(void) { return _mm512_setzero_ps(); }
-T512 static inline float hsum_512(__m512 x) { return _mm512_reduce_add_ps(x); }
-T512 static inline float h2f_512(uint16_t h) { return _cvtsh_ss(h); }
-
-T256 static inline __m256 ldh_256(const uint16_t *p) { return _mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)p)); }
-T256 static inline __m256 ldf_256(const float *p) { return _mm256_loadu_ps(p); }
-T256 static inline void stf_256(float *p, __m256 x) { _mm256_storeu_ps(p, x); }
-T256 static inline __m256 fma_256(__m256 a, __m256 b, __m256 c) { return _mm256_fmadd_ps(a, b, c); }
-T256 static inline __m256 add_256(__m256 a, __m256 b) { return _mm256_add_ps(a, b); }
-T256 static inline __m256 zero_256(void) { return _mm256_setzero_ps(); }
-T256 static inline float hsum_256(__m256 x) {
-    __m128 s = _mm_add_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
-    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
-}
-T256 static inline float h2f_256(uint16_t h) { return _cvtsh_ss(h); }
-"""
-
-# One body per instruction set: $S names the helpers above, $V is their vector type, $W its width.
-# A (rows, stride lda), w (d,), wt (k, d) (the columns of the right-hand side), y (rows, k) dense.
-_NATIVE_BODY = r"""
-/* y[i] = A[i] . w */
-$T void lsm_mv16_$S(const uint16_t *A, int64_t lda, const float *w, float *y, int64_t r0, int64_t r1, int64_t d) {
-    for (int64_t i = r0; i < r1; i++) {
-        const uint16_t *a = A + i * lda;
-        $V c0 = zero_$S(), c1 = zero_$S();
-        int64_t j = 0;
-        for (; j + 2 * $W <= d; j += 2 * $W) {
-            _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-            c0 = fma_$S(ldh_$S(a + j), ldf_$S(w + j), c0);
-            c1 = fma_$S(ldh_$S(a + j + $W), ldf_$S(w + j + $W), c1);
-        }
-        float s = hsum_$S(add_$S(c0, c1));
-        for (; j < d; j++) s += h2f_$S(a[j]) * w[j];
-        y[i] = s;
-    }
-}
-$T void lsm_mv32_$S(const float *A, int64_t lda, const float *w, float *y, int64_t r0, int64_t r1, int64_t d) {
-    for (int64_t i = r0; i < r1; i++) {
-        const float *a = A + i * lda;
-        $V c0 = zero_$S(), c1 = zero_$S();
-        int64_t j = 0;
-        for (; j + 2 * $W <= d; j += 2 * $W) {
-            _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-            _mm_prefetch((const char *)(a + j + $W) + PF, _MM_HINT_T0);
-            c0 = fma_$S(ldf_$S(a + j), ldf_$S(w + j), c0);
-            c1 = fma_$S(ldf_$S(a + j + $W), ldf_$S(w + j + $W), c1);
-        }
-        float s = hsum_$S(add_$S(c0, c1));
-        for (; j < d; j++) s += a[j] * w[j];
-        y[i] = s;
-    }
-}
-/* y[i] = |A[i]|^2 */
-$T void lsm_ss16_$S(const uint16_t *A, int64_t lda, float *y, int64_t r0, int64_t r1, int64_t d) {
-    for (int64_t i = r0; i < r1; i++) {
-        const uint16_t *a = A + i * lda;
-        $V c0 = zero_$S(), c1 = zero_$S();
-        int64_t j = 0;
-        for (; j + 2 * $W <= d; j += 2 * $W) {
-            _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-            $V x0 = ldh_$S(a + j), x1 = ldh_$S(a + j + $W);
-            c0 = fma_$S(x0, x0, c0);
-            c1 = fma_$S(x1, x1, c1);
-        }
-        float s = hsum_$S(add_$S(c0, c1));
-        for (; j < d; j++) { float x = h2f_$S(a[j]); s += x * x; }
-        y[i] = s;
-    }
-}
-$T void lsm_ss32_$S(const float *A, int64_t lda, float *y, int64_t r0, int64_t r1, int64_t d) {
-    for (int64_t i = r0; i < r1; i++) {
-        const float *a = A + i * lda;
-        $V c0 = zero_$S(), c1 = zero_$S();
-        int64_t j = 0;
-        for (; j + 2 * $W <= d; j += 2 * $W) {
-            _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-            _mm_prefetch((const char *)(a + j + $W) + PF, _MM_HINT_T0);
-            $V x0 = ldf_$S(a + j), x1 = ldf_$S(a + j + $W);
-            c0 = fma_$S(x0, x0, c0);
-            c1 = fma_$S(x1, x1, c1);
-        }
-        float s = hsum_$S(add_$S(c0, c1));
-        for (; j < d; j++) s += a[j] * a[j];
-        y[i] = s;
-    }
-}
-/* y[i, c] = A[i] . wt[c], c < k: the row is read once (converted into tmp, d floats, for float16) */
-$T static inline float dot_$S(const float *a, const float *w, int64_t d) {
-    $V c0 = zero_$S(), c1 = zero_$S();
-    int64_t j = 0;
-    for (; j + 2 * $W <= d; j += 2 * $W) {
-        c0 = fma_$S(ldf_$S(a + j), ldf_$S(w + j), c0);
-        c1 = fma_$S(ldf_$S(a + j + $W), ldf_$S(w + j + $W), c1);
-    }
-    float s = hsum_$S(add_$S(c0, c1));
-    for (; j < d; j++) s += a[j] * w[j];
-    return s;
-}
-$T void lsm_mk16_$S(const uint16_t *A, int64_t lda, const float *wt, float *y, int64_t r0, int64_t r1, int64_t d,
-                    int64_t k, float *tmp) {
-    for (int64_t i = r0; i < r1; i++) {
-        const uint16_t *a = A + i * lda;
-        int64_t j = 0;
-        for (; j + 2 * $W <= d; j += 2 * $W) {
-            _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-            stf_$S(tmp + j, ldh_$S(a + j));
-            stf_$S(tmp + j + $W, ldh_$S(a + j + $W));
-        }
-        for (; j < d; j++) tmp[j] = h2f_$S(a[j]);
-        for (int64_t c = 0; c < k; c++) y[i * k + c] = dot_$S(tmp, wt + c * d, d);
-    }
-}
-$T void lsm_mk32_$S(const float *A, int64_t lda, const float *wt, float *y, int64_t r0, int64_t r1, int64_t d,
-                    int64_t k, float *tmp) {
-    (void)tmp;
-    for (int64_t i = r0; i < r1; i++) {
-        const float *a = A + i * lda;
-        for (int64_t j = 0; j < d; j += 16) _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-        for (int64_t c = 0; c < k; c++) y[i * k + c] = dot_$S(a, wt + c * d, d);
-    }
-}
-"""
-# K > NATIVE_MAX_K on AVX-512: a register-blocked GEMM (MR rows x up to 64 columns of accumulators,
-# W in KC-row slices that stay in L1), on float16 rows converted into an L2-sized buffer first.
-# ~1.2x faster than conversion + MKL for K = 40 (MKL packs every block again before multiplying).
-_NATIVE_GEMM = r"""
-#include <string.h>
-#define KC 256
-#define MRS 8 /* rows per micro-panel for up to 48 columns; 6 for 64 (24 accumulators of 32 registers) */
-
-#define MICRO(NV, M)                                                                                \
-T512 static void micro_##NV(const float *a, int64_t lda, const float *wp, int64_t ldw, int64_t kc,     \
-                            float *y, int64_t ldy, int64_t rows, int64_t cols, int acc_in) {          \
-    __m512 acc[M][NV];                                                                              \
-    for (int r = 0; r < M; r++) for (int v = 0; v < NV; v++) {                                     \
-        int64_t left = cols - 16 * v;                                                               \
-        __mmask16 mk = left >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << left) - 1);              \
-        acc[r][v] = (acc_in && r < rows) ? _mm512_maskz_loadu_ps(mk, y + r * ldy + 16 * v) : _mm512_setzero_ps(); \
-    }                                                                                               \
-    for (int64_t j = 0; j < kc; j++) {                                                              \
-        __m512 w[NV];                                                                               \
-        for (int v = 0; v < NV; v++) w[v] = _mm512_loadu_ps(wp + j * ldw + 16 * v);                 \
-        for (int r = 0; r < M; r++) {                                                               \
-            __m512 b = _mm512_set1_ps(a[r * lda + j]);                                              \
-            for (int v = 0; v < NV; v++) acc[r][v] = _mm512_fmadd_ps(b, w[v], acc[r][v]);          \
-        }                                                                                           \
-    }                                                                                               \
-    for (int r = 0; r < rows; r++)                                                                  \
-        for (int v = 0; v < NV; v++) {                                                              \
-            int64_t left = cols - 16 * v;                                                           \
-            if (left >= 16) _mm512_storeu_ps(y + r * ldy + 16 * v, acc[r][v]);                      \
-            else if (left > 0) _mm512_mask_storeu_ps(y + r * ldy + 16 * v, (__mmask16)((1u << left) - 1), acc[r][v]); \
-        }                                                                                           \
-}
-MICRO(1, MRS) MICRO(2, MRS) MICRO(3, MRS) MICRO(4, 6)
-
-/* y (rows, k) = a (rows, d; stride lda) @ W, wp = W zero-padded to (d, kp); pad: MRS * KC floats */
-T512 static void panel_512(const float *a, int64_t lda, const float *wp, int64_t kp, int64_t d, float *y, int64_t k,
-                           int64_t rows, float *pad) {
-    for (int64_t c = 0; c < k; c += 64) {
-        int64_t cols = k - c < 64 ? k - c : 64;
-        int nv = (int)((cols + 15) / 16);
-        int64_t mr = nv == 4 ? 6 : MRS;
-        for (int64_t j0 = 0; j0 < d; j0 += KC) {
-            int64_t kc = d - j0 < KC ? d - j0 : KC;
-            const float *wc = wp + j0 * kp + c;
-            for (int64_t i = 0; i < rows; i += mr) {
-                int64_t m = rows - i < mr ? rows - i : mr;
-                const float *ai = a + i * lda + j0;
-                int64_t la = lda;
-                if (m < mr) { /* the last rows, zero-padded to a full micro-panel */
-                    memset(pad, 0, sizeof(float) * mr * kc);
-                    for (int64_t r = 0; r < m; r++) memcpy(pad + r * kc, ai + r * lda, sizeof(float) * kc);
-                    ai = pad; la = kc;
-                }
-                float *yc = y + i * k + c;
-                switch (nv) {
-                    case 1: micro_1(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
-                    case 2: micro_2(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
-                    case 3: micro_3(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
-                    default: micro_4(ai, la, wc, kp, kc, yc, k, m, cols, j0 > 0); break;
-                }
-            }
-        }
-    }
-}
-T512 void lsm_mm16_512(const uint16_t *A, int64_t lda, const float *wp, int64_t kp, float *y, int64_t r0, int64_t r1,
-                       int64_t d, int64_t k, float *buf, int64_t rb, float *pad) {
-    for (int64_t s = r0; s < r1; s += rb) {
-        int64_t rows = r1 - s < rb ? r1 - s : rb;
-        for (int64_t i = 0; i < rows; i++) {
-            const uint16_t *a = A + (s + i) * lda;
-            float *o = buf + i * d;
-            int64_t j = 0;
-            for (; j + 32 <= d; j += 32) {
-                _mm_prefetch((const char *)(a + j) + PF, _MM_HINT_T0);
-                _mm512_storeu_ps(o + j, ldh_512(a + j));
-                _mm512_storeu_ps(o + j + 16, ldh_512(a + j + 16));
-            }
-            for (; j < d; j++) o[j] = h2f_512(a[j]);
-        }
-        panel_512(buf, d, wp, kp, d, y + s * k, k, rows, pad);
-    }
-}
-T512 void lsm_mm32_512(const float *A, int64_t lda, const float *wp, int64_t kp, float *y, int64_t r0, int64_t r1,
-                       int64_t d, int64_t k, float *buf, int64_t rb, float *pad) {
-    (void)buf; (void)rb;
-    panel_512(A + r0 * lda, lda, wp, kp, d, y + r0 * k, k, r1 - r0, pad);
-}
-"""
+# The kernels' C source ships as package data (backend/kernels/*.c) and is compiled as one file:
+# - dot_common.c: CPU detection and the load/FMA helpers of each instruction set;
+# - dot_rows.c, once per instruction set (a string.Template): $S names the helpers above, $V is their
+#   vector type, $W its width. A (rows, stride lda), w (d,), wt (k, d) (the columns of the right-hand
+#   side), y (rows, k) dense;
+# - dot_gemm.c, for K > NATIVE_MAX_K on AVX-512: a register-blocked GEMM (MR rows x up to 64 columns of
+#   accumulators, W in KC-row slices that stay in L1), on float16 rows converted into an L2-sized buffer
+#   first. ~1.2x faster than conversion + MKL for K = 40 (MKL packs every block again before multiplying).
+_KERNEL_FILES = ("dot_common.c", "dot_rows.c", "dot_gemm.c")
 # Rows of float16 converted at a time for the GEMM kernel (about 384 KB of float32: L2-resident).
 NATIVE_GEMM_BUF_BYTES = 384 << 10
 _NATIVE_GEMM_KC, _NATIVE_GEMM_MR = 256, 8
@@ -496,10 +287,10 @@ _NATIVE_LOCK = threading.Lock()
 
 
 def _native_source() -> str:
-    from string import Template
-
-    return (_NATIVE_SRC + "".join(Template(_NATIVE_BODY).substitute(isa) for isa in _NATIVE_ISAS.values())
-            + _NATIVE_GEMM)
+    """The kernels' C source: the common part, the row kernels once per instruction set, the GEMM."""
+    common, rows, gemm = (resources.files("backend").joinpath(f"kernels/{name}").read_text(encoding="utf-8")
+                          for name in _KERNEL_FILES)
+    return common + "".join(Template(rows).substitute(isa) for isa in _NATIVE_ISAS.values()) + gemm
 
 
 def _native_cache_dir() -> Path:
@@ -511,13 +302,6 @@ def _native_cache_dir() -> Path:
 
 def _native_build() -> Path | None:
     """The compiled kernels (cached per source, compiler and flags); None if they cannot be built."""
-    import hashlib
-    import platform
-    import shlex
-    import shutil
-    import subprocess
-    import tempfile
-
     if platform.machine().lower() not in ("x86_64", "amd64") or os.name != "posix":
         return None
     cc = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")]
@@ -552,8 +336,6 @@ class _Kernels:
     """The native kernels of one instruction set, with their ctypes signatures."""
 
     def __init__(self, lib, suffix: str) -> None:
-        import ctypes
-
         p, i = ctypes.c_void_p, ctypes.c_int64
         sig = {"mv16": [p, i, p, p, i, i, i], "mv32": [p, i, p, p, i, i, i],
                "ss16": [p, i, p, i, i, i], "ss32": [p, i, p, i, i, i],
@@ -578,10 +360,6 @@ def _native() -> _Kernels | None:
 
 
 def _native_load() -> _Kernels | None:
-    import ctypes
-    import logging
-
-    log = logging.getLogger(__name__)
     if os.environ.get("LSM_NATIVE_DOT", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
     try:
@@ -591,8 +369,6 @@ def _native_load() -> _Kernels | None:
             return None
         lib = ctypes.CDLL(str(path))
         if path.parent.name.startswith("lsm-native-"):  # a private build: loaded, so no longer needed
-            import shutil
-
             shutil.rmtree(path.parent, ignore_errors=True)
         lib.lsm_level.restype = ctypes.c_int
         level = lib.lsm_level()

@@ -9,6 +9,8 @@ from __future__ import annotations
 import threading
 import tracemalloc
 import warnings
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,6 +185,19 @@ def test_native_build_is_cached(tmp_path, monkeypatch):
     before = p.stat().st_mtime_ns
     assert lm._native_build() == p and p.stat().st_mtime_ns == before
     assert [x.name for x in tmp_path.iterdir()] == [p.name]  # no build leftovers
+
+
+def test_kernel_source_ships_as_package_data():
+    """The C source is read from backend/kernels/*.c (listed in pyproject's package-data) and composed
+    into one file: the common part, the row kernels for both instruction sets, the GEMM."""
+    src = lm._native_source()
+    files = [resources.files("backend").joinpath(f"kernels/{n}").read_text() for n in lm._KERNEL_FILES]
+    assert src.startswith(files[0]) and src.endswith(files[2]) and "$" in files[1] and "$" not in src
+    for isa in ("512", "256"):
+        assert f"void lsm_mv16_{isa}(" in src and f"void lsm_mk32_{isa}(" in src
+    assert "void lsm_mm16_512(" in src
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    assert '"kernels/*.c"' in pyproject
 
 
 def test_native_can_be_switched_off(monkeypatch):
