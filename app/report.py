@@ -1,7 +1,7 @@
 """The HTML report of an evaluation run: one self-contained offline page plus PNG/SVG figures.
 
-``report.html`` inlines plotly.js from the installed plotly package (no CDN, no network) and
-every figure of :mod:`app.figures`; ``figures/<name>.png`` and ``.svg`` are rendered by kaleido
+``report.html`` (the Jinja2 template ``app/templates/report.html.j2``) inlines plotly.js from the
+installed plotly package (no CDN, no network) and every figure of :mod:`app.figures`; ``figures/<name>.png`` and ``.svg`` are rendered by kaleido
 with the system Chromium (``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be
 fetched from a CDN). When any map is simulated, the page says so at the top, in every section
 and on every figure.
@@ -10,7 +10,6 @@ and on every figure.
 from __future__ import annotations
 
 import asyncio
-import html
 import json
 import os
 import shutil
@@ -18,6 +17,7 @@ import threading
 from pathlib import Path
 from typing import Callable, Mapping
 
+import jinja2
 import plotly.graph_objects as go
 from plotly.offline import get_plotlyjs
 
@@ -28,6 +28,13 @@ from . import figures as F
 
 CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome")
 FIG_SIZE = {"table1": (1100, None), "w2_histograms": (1000, None)}
+TEMPLATE = "report.html.j2"
+MAP_COLUMNS = ("map", "scene", "method", "encoder", "dim", "cell_size", "n_voxels", "dtype", "simulated",
+               "query_encoder")
+# Autoescape on: values are escaped unless the template marks them safe (the CSS, plotly.js and
+# plotly's figure divs).
+_TEMPLATES = jinja2.Environment(loader=jinja2.PackageLoader("app", "templates"), autoescape=True,
+                                undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
 
 CAPTIONS = {
     "table1": "Macro averages over (map, query) rows whose ground truth is non-empty (rows with 0/0 skipped and "
@@ -133,58 +140,34 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
     return written
 
 
-def _table_html(rows, cols) -> str:
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
-    body = []
-    for r in rows:
-        cells = []
-        for c in cols:
-            v = r.get(c)
-            if isinstance(v, float):
-                v = "n/a" if v != v else f"{v:.4g}"
-            cells.append(f"<td>{html.escape(str(v if v is not None else ''))}</td>")
-        body.append("<tr>" + "".join(cells) + "</tr>")
-    return f"<table class='t'><tr>{head}</tr>{''.join(body)}</table>"
+def _cell(v) -> str:
+    """A table cell: floats to 4 significant digits (NaN: n/a), None empty."""
+    if isinstance(v, float):
+        return "n/a" if v != v else f"{v:.4g}"
+    return str(v if v is not None else "")
 
 
 def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bool) -> str:
-    """The report page as one HTML string (plotly.js inlined once)."""
-    sim = (f"<div class='sim'>{html.escape(F.SIM_NOTE)}. Every number on this page describes the simulated "
-           f"benchmark.</div>") if simulated else ""
-    tag = "<span class='simtag'>[simulated maps]</span>" if simulated else ""
+    """The report page as one HTML string (plotly.js inlined once), from templates/report.html.j2."""
     opts = tables.get("options", {})
     vers = tables.get("versions", {})
     maps = tables.get("maps", [])
-    parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>LSM Inspector report"
-             f"{' (SIMULATED maps)' if simulated else ''}</title><style>{CSS}</style>"
-             f"<script type='text/javascript'>{get_plotlyjs()}</script></head><body>",
-             "<header><h1>LSM Inspector: evaluation report</h1>"
-             f"<p>{len(maps)} maps, preset <b>{html.escape(str(opts.get('preset', '')))}</b>, modes "
-             f"{html.escape(', '.join(opts.get('modes', [])))}; "
-             f"lsm-inspector {html.escape(str(vers.get('lsm_inspector', '')))}"
-             f"</p></header>", sim, "<main>"]
-    nav = [("maps", "Maps"), ("table1", "Table I")] + [(k, k.replace("_", " ")) for k in figs if k != "table1"] + \
-        [("options", "Options")]
-    parts.append("<nav>" + "".join(f"<a href='#{k}'>{html.escape(v)}</a>" for k, v in nav) + "</nav>")
-    parts.append(f"<section id='maps'><h2>Maps{tag}</h2>" + _table_html(
-        maps, ["map", "scene", "method", "encoder", "dim", "cell_size", "n_voxels", "dtype", "simulated",
-               "query_encoder"]) + "</section>")
+    sections = []
     for name, fig in figs.items():
-        cap = CAPTIONS.get(name, CAPTIONS["w2_labels"] if name.startswith("w2_labels") else "")
+        meta = fig.layout.meta if isinstance(fig.layout.meta, dict) else {}
         div = fig.to_html(full_html=False, include_plotlyjs=False, div_id=f"fig_{name}",
                           config={"displaylogo": False, "responsive": True})
-        meta = fig.layout.meta if isinstance(fig.layout.meta, dict) else {}
-        parts.append(f"<section id='{name}'><h2>{html.escape(meta.get('title') or name)}{tag}</h2>"
-                     f"<p class='cap'>{html.escape(cap)} Files: <code>figures/{name}.png</code>, "
-                     f"<code>figures/{name}.svg</code>.</p>{div}</section>")
-    skipped = tables.get("skipped") or []
-    parts.append(f"<section id='options'><h2>Options and versions{tag}</h2><p class='cap'>Every option of the run "
-                 f"(methods.md §8 lists the reference-code compatibility ones).</p><pre>"
-                 f"{html.escape(json.dumps(opts, indent=1))}</pre><pre>{html.escape(json.dumps(vers, indent=1))}</pre>"
-                 + (("<p class='cap'>Skipped:</p><ul>" + "".join(f"<li>{html.escape(s)}</li>" for s in skipped[:200])
-                     + "</ul>") if skipped else "") + "</section>")
-    parts.append(f"</main>{sim}</body></html>")
-    return "".join(parts)
+        sections.append({"id": name, "title": meta.get("title") or name, "div": div,
+                         "caption": CAPTIONS.get(name, CAPTIONS["w2_labels"] if name.startswith("w2_labels") else "")})
+    nav = [("maps", "Maps"), ("table1", "Table I")] + [(k, k.replace("_", " ")) for k in figs if k != "table1"] + \
+        [("options", "Options")]
+    return _TEMPLATES.get_template(TEMPLATE).render(
+        simulated=simulated, sim_note_text=F.SIM_NOTE, css=CSS, plotlyjs=get_plotlyjs(),
+        n_maps=len(maps), preset=str(opts.get("preset", "")), modes=", ".join(opts.get("modes", [])),
+        version=str(vers.get("lsm_inspector", "")), nav=nav, map_columns=MAP_COLUMNS,
+        map_rows=[[_cell(r.get(c)) for c in MAP_COLUMNS] for r in maps], sections=sections,
+        options_json=json.dumps(opts, indent=1), versions_json=json.dumps(vers, indent=1),
+        skipped=(tables.get("skipped") or [])[:200])
 
 
 def write_report(tables: Mapping, out_dir: str | Path, *, simulated: bool, images: bool = True,
