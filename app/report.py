@@ -1,9 +1,9 @@
 """The HTML report of an evaluation run: one self-contained offline page plus PNG/SVG figures.
 
 ``report.html`` (the Jinja2 template ``app/templates/report.html.j2``) inlines plotly.js from the
-installed plotly package (no CDN, no network) and every figure of :mod:`app.figures`; ``figures/<name>.png`` and ``.svg`` are rendered by kaleido
-with the system Chromium (``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be
-fetched from a CDN). When any map is simulated, the page says so at the top, in every section
+installed plotly package (no CDN, no network) and every figure of :mod:`app.figures`;
+``figures/<name>.png`` and ``.svg`` are rendered by kaleido with the system Chromium
+(``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be fetched from a CDN). When any map is simulated, the page says so at the top, in every section
 and on every figure.
 """
 
@@ -15,7 +15,7 @@ import os
 import shutil
 import threading
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Mapping
 
 import jinja2
 import plotly.graph_objects as go
@@ -23,6 +23,7 @@ from plotly.offline import get_plotlyjs
 
 from backend.errors import LSMError
 from backend.io.atomic import atomic_path
+from backend.progress import Progress, tick
 
 from . import figures as F
 
@@ -102,7 +103,7 @@ def _run(coro):
 
 
 def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=("png", "svg"),
-                  progress: Callable[[float, str], object] | None = None, timeout: float = 120) -> list[Path]:
+                  progress: Progress = None, timeout: float = 120) -> list[Path]:
     """Render each figure to ``folder/<name>.<fmt>`` with kaleido and the system Chromium (one
     browser for all); files are written atomically. Raises LSMError when no browser is found."""
     import kaleido
@@ -127,8 +128,7 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
                 with atomic_path(target) as tmp:
                     tmp.write_bytes(data)
                 written.append(target)
-                if progress is not None:
-                    progress((i + 1) / len(jobs), f"figure {name}.{fmt}")
+                tick(progress, (i + 1) / len(jobs), f"figure {name}.{fmt}")
 
     try:
         _run(go_all())
@@ -171,7 +171,7 @@ def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bo
 
 
 def write_report(tables: Mapping, out_dir: str | Path, *, simulated: bool, images: bool = True,
-                 progress: Callable[[float, str], object] | None = None) -> list[Path]:
+                 progress: Progress = None) -> list[Path]:
     """Write ``report.html`` and (``images``) ``figures/*.png|svg`` into ``out_dir``.
 
     ``tables``: ``backend.evaluation.summary_dict(result)`` (or any mapping with the same keys).

@@ -49,6 +49,19 @@ class LabelSet:
     def readable(self, i: int) -> str:
         return readable(self.names[i])
 
+    def counts(self, ids: np.ndarray) -> dict[str, int]:
+        """Number of voxels per label name, for the labels present, in id order.
+
+        Raises:
+            LSMError: an id outside the label set.
+        """
+        ids = np.asarray(ids).astype(np.int64, copy=False).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= len(self)):
+            raise LSMError(f"ids must be in 0..{len(self) - 1} ({self.name}), got {int(ids.min())}..{int(ids.max())}",
+                           field="labels")
+        cnt = np.bincount(ids, minlength=len(self))
+        return {self.names[i]: int(c) for i, c in enumerate(cnt) if c}
+
     def colors_rgb(self) -> np.ndarray:
         """(L, 3) uint8 colours."""
         return np.array([[int(c[1:3], 16), int(c[3:5], 16), int(c[5:7], 16)] for c in self.colors],

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from .errors import LSMError
 from .labels import LabelSet, get_label_set
-from .products import dot, float32_chunks, row_norms
-
+from .products import dot, row_norms
 
 
 @dataclass
@@ -62,7 +60,6 @@ class LatentMap:
         self._lock = threading.Lock()
         self._norms: np.ndarray | None = None
         self._inv_norms: np.ndarray | None = None
-        self._unit: np.ndarray | None = None
         self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
         self.cell_size = float(self.cell_size)
@@ -165,11 +162,6 @@ class LatentMap:
         """(N, 3) float64 metric voxel centres."""
         return self.origin + (self.indices.astype(np.float64) + 0.5) * self.cell_size
 
-    @property
-    def bits(self) -> int:
-        """Map size in bits: N * D * bits per stored value."""
-        return self.n * self.dim * self.features.dtype.itemsize * 8
-
     # ------------------------------------------------------------------ features
     @property
     def norms(self) -> np.ndarray:
@@ -187,20 +179,6 @@ class LatentMap:
     @property
     def n_zero_features(self) -> int:
         return int((self.norms == 0).sum())
-
-    @property
-    def unit_features(self) -> np.ndarray:
-        """(N, D) float32 L2-normalised features (zero rows stay zero); computed once, chunked."""
-        if self._unit is None:
-            norms = self.norms
-            with self._lock:
-                if self._unit is None:
-                    out = np.empty(self.features.shape, np.float32)
-                    for s, chunk in float32_chunks(self.features):
-                        nn = torch.from_numpy(norms[s:s + len(chunk)]).clamp_min(1e-30)[:, None]
-                        out[s:s + len(chunk)] = (chunk / nn).numpy()
-                    self._unit = out
-        return self._unit
 
     def dot(self, vectors: np.ndarray) -> np.ndarray:
         """Raw features times ``vectors`` (D,) or (D, K): float32 result (N,) or (N, K).
@@ -272,18 +250,8 @@ class LatentMap:
 
     # ------------------------------------------------------------------ misc
     def label_counts(self) -> dict[str, int]:
-        if self.labels is None:
-            return {}
-        ls = self.label_set
-        cnt = np.bincount(self.labels.astype(np.int64), minlength=len(ls))
-        return {ls.names[i]: int(c) for i, c in enumerate(cnt) if c}
-
-    def subset(self, rows: np.ndarray) -> "LatentMap":
-        """A new map with the given rows (bool mask or indices)."""
-        pick = lambda a: None if a is None else a[rows]
-        return LatentMap(self.indices[rows], np.ascontiguousarray(self.features[rows]), self.cell_size,
-                         self.origin.copy(), pick(self.labels), pick(self.instances), pick(self.rgb),
-                         pick(self.weights), replace(self.meta), None)
+        """Voxels per ground-truth label name (labels present only, in id order); {} without labels."""
+        return {} if self.labels is None else self.label_set.counts(self.labels)
 
     def summary(self) -> dict[str, Any]:
         return {

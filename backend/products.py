@@ -32,9 +32,6 @@ import torch
 
 from .threads import single_thread_worker
 
-# Rows per chunk when converting features: 4096 x 768 x 4 B = 12 MB of float32 at a time, so reading a
-# map needs little beyond the feature matrix itself.
-CHUNK_ROWS = 4096
 # Bytes of one block of a product with the raw features once in float32: float16 blocks are converted
 # into a per-thread buffer of this size, which stays in the L2 cache (2 MB per core on the reference
 # machine) while it is multiplied, so the matrix is read from memory once and no memory is allocated
@@ -155,14 +152,6 @@ def _as_tensor(block: np.ndarray) -> torch.Tensor:
     with warnings.catch_warnings():  # read-only memory maps: we never write through the tensor
         warnings.simplefilter("ignore", UserWarning)
         return torch.from_numpy(block)
-
-
-def float32_chunks(features: np.ndarray):
-    """Yield (start, float32 torch chunk) over rows; no copy for float32 input."""
-    n = features.shape[0]
-    for s in range(0, n, CHUNK_ROWS):
-        t = _as_tensor(features[s:s + CHUNK_ROWS])
-        yield s, (t if t.dtype == torch.float32 else t.float())
 
 
 def dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:

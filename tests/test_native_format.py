@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
 
 from backend import LatentMap, LSMError, MapMeta
-from backend.io import find_maps, read_map, write_map
+from app.cli import main
+from backend.io import find_maps, read_header, read_label_counts, read_map, write_map
 from backend.io.atomic import atomic_path
 
 
@@ -124,7 +127,7 @@ def test_zero_rows_are_allowed_and_have_zero_similarity():
     m = LatentMap(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), f, 0.05)
     assert m.n_zero_features == 1
     c = m.cosine(np.array([0.5, 0.5, 0.5, 0.5], np.float32))
-    assert np.allclose(c, [1, 0, 1]) and np.all(np.isfinite(m.unit_features))
+    assert np.allclose(c, [1, 0, 1]) and np.array_equal(m.inv_norms, [0.5, 0, 0.5])
 
 
 def test_grid_lookup_and_dense():
@@ -137,13 +140,13 @@ def test_grid_lookup_and_dense():
     assert np.array_equal(m.from_dense(m.to_dense(vals, fill=-1)), vals)
 
 
-def test_unit_features_and_dot_match_numpy():
-    m = _map(np.float16, n=40000, d=32)  # more than one chunk
+def test_dot_and_cosine_match_numpy():
+    m = _map(np.float16, n=40000, d=32)  # more than one block
     f = m.features.astype(np.float64)
     v = np.random.default_rng(3).standard_normal((32, 3))
     assert np.allclose(m.dot(v), f @ v, rtol=1e-4, atol=1e-3)
     u = f / np.linalg.norm(f, axis=1, keepdims=True)
-    assert np.allclose(m.unit_features, u, atol=1e-6)
+    assert np.allclose(m.cosine(v / np.linalg.norm(v, axis=0)), u @ (v / np.linalg.norm(v, axis=0)), atol=1e-5)
 
 
 def test_find_maps(tmp_path):
@@ -155,3 +158,30 @@ def test_find_maps(tmp_path):
         find_maps([tmp_path / "empty"])
     with pytest.raises(LSMError, match="nothing: no such file"):
         find_maps([tmp_path / "nothing"])
+
+
+def test_header_and_label_counts_read_no_feature(tmp_path, capsys):
+    """read_header, read_label_counts and `lsm info` answer from the attributes and the labels alone:
+    a map whose features are damaged (NaN) still describes itself; read_map refuses it."""
+    m = _map(np.float16, n=300)
+    p = write_map(m, tmp_path / "m.lsm.h5")
+    with h5py.File(p, "a") as h:
+        h["features"][0, 0] = np.nan
+    with pytest.raises(LSMError, match="row 0 contains NaN"):
+        read_map(p)
+    h = read_header(p)
+    assert (h.n_voxels, h.dim, h.dtype, h.cell_size, h.origin) == (300, 16, "float16", 0.05, (1.0, -2.0, 0.5))
+    assert h.has_labels and h.has_instances and h.has_rgb and h.has_weights and not h.simulated
+    assert read_label_counts(p) == m.label_counts() and sum(read_label_counts(p).values()) == 300
+    assert main(["info", str(p), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["labels"] == m.label_counts() and info["origin"] == [1.0, -2.0, 0.5] and info["n_voxels"] == 300
+    assert main(["info", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "300 at 0.05 m  (0.0 MiB of features)" in out and "(16-d, float16)" in out
+    bare = write_map(LatentMap(np.array([[0, 0, 0]]), np.ones((1, 4), np.float32), 0.1), tmp_path / "b.lsm.h5")
+    assert read_label_counts(bare) == {} and not read_header(bare).has_labels
+    with h5py.File(p, "a") as f:
+        f["labels"][3] = 99
+    with pytest.raises(LSMError, match=r"m.lsm.h5: labels: ids must be in 0..41 \(mpcat40\), got 0..99"):
+        read_label_counts(p)

@@ -1,10 +1,11 @@
-"""`lsm info MAP [--json]`: what a map holds."""
+"""`lsm info MAP [--json]`: what a map holds, from its header and labels (its features are never read)."""
 
 from __future__ import annotations
 
 import json
 
-from backend.io import load_map
+from backend.io import read_header, read_label_counts
+from backend.resolution import feature_bits
 
 
 def register(sub) -> None:
@@ -16,18 +17,19 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    m = load_map(args.map, mmap=True)
-    info = m.summary()
-    info["path"] = args.map
+    h = read_header(args.map)
+    info = {"path": args.map, "scene": h.scene, "method": h.method, "encoder": h.encoder, "dim": h.dim,
+            "n_voxels": h.n_voxels, "cell_size": h.cell_size, "origin": list(h.origin),
+            "labels": read_label_counts(args.map)}
     if args.json:
         print(json.dumps(info))
         return 0
     print(f"{args.map}")
-    print(f"  scene     {info['scene']}{'  (simulated)' if m.meta.simulated else ''}")
+    print(f"  scene     {info['scene']}{'  (simulated)' if h.simulated else ''}")
     print(f"  method    {info['method']}")
-    print(f"  encoder   {info['encoder']} ({info['dim']}-d, {m.features.dtype})")
+    print(f"  encoder   {info['encoder']} ({info['dim']}-d, {h.dtype})")
     print(f"  voxels    {info['n_voxels']:,} at {info['cell_size']:g} m"
-          f"  ({m.bits / 8 / 2**20:.1f} MiB of features)")
+          f"  ({feature_bits(h.n_voxels, h.dim, h.dtype) / 8 / 2**20:.1f} MiB of features)")
     print(f"  origin    {', '.join(f'{x:.3f}' for x in info['origin'])} m")
     if info["labels"]:
         top = sorted(info["labels"].items(), key=lambda kv: -kv[1])

@@ -6,10 +6,10 @@ from pathlib import Path
 
 from ..errors import LSMError
 from .importers import IMPORTERS, get_importer, import_openscene, import_vlmaps
-from .native import SUFFIX, MapHeader, read_header, read_map, write_map
+from .native import SUFFIX, MapHeader, read_header, read_label_counts, read_map, write_map
 from .torchsafe import safe_torch_load
 
-__all__ = ["read_map", "read_header", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX",
+__all__ = ["read_map", "read_header", "read_label_counts", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX",
            "IMPORTERS", "get_importer", "import_openscene", "import_vlmaps", "safe_torch_load"]
 
 

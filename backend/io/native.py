@@ -19,16 +19,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .. import __version__
 from ..errors import LSMError
+from ..labels import get_label_set
 from ..latent_map import LatentMap, MapMeta
+from ..progress import Progress, tick
 from .atomic import atomic_path
 
 FORMAT = "lsm-inspector-map"
 FORMAT_VERSION = 1
 SUFFIX = ".lsm.h5"
 OPTIONAL = {"labels": np.int16, "instances": np.int32, "rgb": np.uint8, "weights": np.float32}
-
-from ..progress import Progress, tick
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class MapHeader:
     encoder: str
     label_set: str
     cell_size: float
+    origin: tuple[float, float, float]
     n_voxels: int
     dim: int
     dtype: str
@@ -55,8 +57,6 @@ class MapHeader:
 def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> Path:
     """Write ``m`` to ``path`` atomically (temporary name, then rename). Returns the path."""
     path = Path(path)
-    from .. import __version__
-
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", libver="latest") as h:
             a = h.attrs
@@ -161,7 +161,7 @@ def read_header(path: str | Path) -> MapHeader:
             meta = _meta(h, path)
             return MapHeader(path=path, scene=meta.scene, method=meta.method, encoder=meta.encoder,
                              label_set=meta.label_set, cell_size=_attr(h, path, "cell_size", float),
-                             n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
+                             origin=tuple(float(x) for x in _attr(h, path, "origin", "vec3")), n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
                              simulated=meta.simulated, has_labels="labels" in h, has_instances="instances" in h,
                              has_rgb="rgb" in h, has_weights="weights" in h,
                              format_version=int(h.attrs.get("format_version", -1)))
@@ -169,6 +169,31 @@ def read_header(path: str | Path) -> MapHeader:
         raise
     except (OSError, KeyError, ValueError, TypeError) as e:
         raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
+
+
+def read_label_counts(path: str | Path) -> dict[str, int]:
+    """Voxels per ground-truth label name (as :meth:`LatentMap.label_counts`), read from the labels
+    dataset alone (no feature is read); {} for a map without labels."""
+    path = Path(path)
+    h = _open(path)
+    try:
+        with h:
+            _check(h, path)
+            if "labels" not in h:
+                return {}
+            label_set = _attr(h, path, "label_set", default="mpcat40")
+            ds = h["labels"]
+            if ds.ndim != 1 or not np.issubdtype(ds.dtype, np.integer):
+                raise LSMError(f"expected int16 (N,), got {ds.dtype} {ds.shape}", path=path, field="labels")
+            ids = ds[()]
+    except LSMError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
+    try:
+        return get_label_set(label_set).counts(ids)
+    except LSMError as e:  # unknown label set or ids outside it: say which file
+        raise LSMError(e.detail, path=path, field=e.field) from None
 
 
 def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
