@@ -16,12 +16,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from ..errors import Cancelled, LSMError
+from ..encoders import get_encoder
+from ..errors import LSMError
+from ..io import write_map
+from ..io.atomic import write_text_atomic
 from ..latent_map import LatentMap, MapMeta
+from ..progress import Progress, scaled, tick
 from .catalogue import STYLES, all_captions
 from .features import caption_embeddings, simulate_features
 from .houses import House, SceneObject, make_house
@@ -35,8 +39,6 @@ __all__ = ["METHODS", "SimParams", "House", "SceneObject", "Voxels", "make_house
 MANIFEST = "manifest.json"
 SIMULATED_NOTE = ("SIMULATED map: a procedural house with a simulated mapping method "
                   "(features from sentence-encoder caption embeddings); not a real scan")
-
-Progress = Callable[[float, str], object] | None
 
 
 def house_seeds(seed: int, houses: int) -> list[int]:
@@ -62,15 +64,12 @@ def simulate(house: House, method: str, cell_size: float, seed: int = 0, encoder
     if not (0.005 <= cs <= 1.0):
         raise LSMError(f"cell size {cell_size} m is out of range; expected 0.005 to 1.0 m", field="cell_size")
     if encoder is None:
-        from ..encoders import get_encoder
-
         encoder = get_encoder("minilm")
     p = params or SimParams()
-    if progress:
-        progress(0.0, f"{house.name}: voxelising at {cs:g} m")
+    tick(progress, 0.0, f"{house.name}: voxelising at {cs:g} m")
     vox = voxelise(house, cs, params=p, seed=seed)
-    sub = (lambda f, msg: progress(0.2 + 0.8 * f, msg)) if progress else None
-    feats, weights, info = simulate_features(house, vox, method, encoder, seed=seed, params=p, progress=sub)
+    feats, weights, info = simulate_features(house, vox, method, encoder, seed=seed, params=p,
+                                             progress=scaled(progress, 0.2, 1.0))
     objs = house.objects
     labels = np.array([o.label for o in objs], np.int16)[vox.obj]
     instances = np.array([o.instance for o in objs], np.int32)[vox.obj]
@@ -97,11 +96,8 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float =
 
     Returns the manifest rows (house, method, encoder, cell_size, seed, n_voxels, file, ...).
     Same arguments give byte-identical files. ``progress(fraction, message)`` may return False
-    to cancel (raises :class:`Cancelled`).
+    to cancel (raises :class:`backend.errors.Cancelled`).
     """
-    from ..io import write_map
-    from ..io.atomic import write_text_atomic
-
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
@@ -116,29 +112,22 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float =
         raise LSMError("expected a directory for the sample maps", path=out)
     out.mkdir(parents=True, exist_ok=True)
     p = params or SimParams()
-
-    def report(frac: float, msg: str) -> None:
-        if progress and progress(min(1.0, frac), msg) is False:
-            raise Cancelled()
-
     if encoder is None:
-        from ..encoders import get_encoder
-
-        report(0.0, "loading the text encoder")
+        tick(progress, 0.0, "loading the text encoder")
         encoder = get_encoder("minilm")
     caption_embeddings(encoder)
     rows: list[dict] = []
     steps = houses * len(methods)
     for k, hs in enumerate(house_seeds(seed, houses)):
         name = f"house{k:02d}"
-        report(k * len(methods) / steps, f"{name}: building")
+        tick(progress, k * len(methods) / steps, f"{name}: building")
         house = make_house(hs, name=name, params=p)
         for j, method in enumerate(methods):
             step = k * len(methods) + j
-            sub = lambda f, msg, step=step: report((step + 0.9 * f) / steps, f"{name} {msg}")  # noqa: E731
+            sub = scaled(progress, step / steps, (step + 0.9) / steps, prefix=f"{name} ")
             m = simulate(house, method, cell_size, seed, encoder, params=p, progress=sub)
             fname = map_filename(name, method, cell_size)
-            report((step + 0.9) / steps, f"{name}: writing {fname}")
+            tick(progress, (step + 0.9) / steps, f"{name}: writing {fname}")
             write_map(m, out / fname)
             rows.append({"house": name, "method": method, "encoder": encoder.id, "cell_size": float(cell_size),
                          "seed": int(seed), "n_voxels": m.n, "file": fname, "simulated": True,
@@ -151,5 +140,5 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float =
         "maps": rows,
     }
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=False) + "\n")
-    report(1.0, f"{len(rows)} maps written")
+    tick(progress, 1.0, f"{len(rows)} maps written")
     return rows

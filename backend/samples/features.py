@@ -36,7 +36,7 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
-from typing import Callable, Iterator
+from typing import Iterator
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,6 +45,8 @@ from scipy import ndimage
 from scipy.special import erf
 
 from ..errors import LSMError
+from ..progress import Progress, tick
+from ..threads import torch_threads
 from .catalogue import all_captions
 from .houses import House
 from .params import METHODS, SimParams
@@ -55,8 +57,6 @@ _EMB: dict[str, dict[str, np.ndarray]] = {}
 _SVD: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 _EMB_LOCK = threading.Lock()
 
-Progress = Callable[[float, str], object] | None
-
 __all__ = ["SimParams", "METHODS", "caption_embeddings", "simulate_features", "mixing_weights"]
 
 
@@ -65,14 +65,10 @@ _THREADS_LOCK = threading.RLock()
 
 @contextlib.contextmanager
 def one_torch_thread() -> Iterator[None]:
-    """Run torch with a single intra-op thread inside the block (the previous count is restored)."""
-    with _THREADS_LOCK:
-        old = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(old)
+    """Run torch with one intra-op thread inside the block (:func:`backend.threads.torch_threads`),
+    one block at a time: two threads never restore each other's count in the middle of a simulation."""
+    with _THREADS_LOCK, torch_threads(1):
+        yield
 
 
 def caption_embeddings(encoder) -> dict[str, np.ndarray]:
@@ -212,8 +208,7 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     mu, sd = (1 + amin) / 2, (1 - amin) / math.sqrt(12)
     alpha = np.clip(mu + sd / np.sqrt(n_obs) * rv.standard_normal(vox.n), amin, 1.0).astype(np.float32)
 
-    if progress:
-        progress(0.05, f"{method}: boundary mixing")
+    tick(progress, 0.05, f"{method}: boundary mixing")
     W = mixing_weights(vox, g("bleed_sigma_m") * grow, g("bleed_mix"))
     s_obs = g("voxel_noise") * grow
     noise_scale = (s_obs * n_obs.astype(np.float32) ** (-g("noise_obs_exponent"))).astype(np.float32)
@@ -240,8 +235,7 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
             sig.addmm_(z, mix_basis)
             sig.mul_((t_gain[s:e] / denom)[:, None])
             out[s:e] = sig.half().numpy()
-            if progress:
-                progress(0.1 + 0.9 * e / vox.n, f"{method}: features")
+            tick(progress, 0.1 + 0.9 * e / vox.n, f"{method}: features")
     weights = (n_obs * alpha).astype(np.float32)
     info = {"degradation": round(p.degradation(method, cs), 6), "mean_observations": float(n_obs.mean())}
     return out, weights, info

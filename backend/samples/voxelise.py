@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 
+from ..voxels import cell_of
 from .catalogue import PRIORITY
 from .houses import House
 from .params import SimParams
@@ -83,7 +84,7 @@ def voxelise(house: House, cell_size: float, *, params: SimParams | None = None,
             off += len(m.vertices)
     V, F = np.concatenate(verts), np.concatenate(faces)
     pts, pface, pw = lattice_points(V[F], p.sample_spacing_frac * cs)
-    cell = np.floor((pts - origin) / cs).astype(np.int64)
+    cell = cell_of(pts, cs, origin)
     if cell.min() < 0 or np.any(cell.max(axis=0) >= dims):
         raise AssertionError("geometry outside the voxel grid")
     ck = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
@@ -176,7 +177,7 @@ def _visible(idx3: np.ndarray, house: House, origin: np.ndarray, cs: float) -> n
         for z in (1.3, 2.0):
             gx, gy = np.meshgrid(xs, ys, indexing="ij")
             pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)], 1)
-            seeds.append(np.floor((pts - origin) / cs).astype(np.int64))
+            seeds.append(cell_of(pts, cs, origin))
     seeds = np.concatenate(seeds)
     ids = np.unique(lab[seeds[:, 0], seeds[:, 1], seeds[:, 2]])
     air = np.isin(lab, ids[ids > 0])
