@@ -1,17 +1,20 @@
-"""Progress bars for long backend work (the backend takes a ``progress(fraction, message)`` callback)."""
+"""Progress bars for long backend work (the backend takes a :data:`backend.progress.Progress` callback)."""
 
 from __future__ import annotations
 
 import contextlib
 import sys
-from typing import Callable, Iterator
+from typing import Iterator
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from backend.progress import Progress as ProgressCallback
+
 
 @contextlib.contextmanager
-def progress_bar(title: str, *, enabled: bool | None = None) -> Iterator[Callable[[float, str], None]]:
-    """Yield a ``progress(fraction, message)`` callback that draws a bar on stderr."""
+def progress_bar(title: str, *, enabled: bool | None = None) -> Iterator[ProgressCallback]:
+    """Yield a ``progress(fraction, message)`` callback that draws a bar on stderr (a no-op when
+    ``enabled`` is False, or None and stderr is not a terminal)."""
     if enabled is None:
         enabled = sys.stderr.isatty()
     if not enabled:
