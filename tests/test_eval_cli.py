@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from backend.evaluation import COLUMNS, evaluate, make_options
+from backend.evaluation import COLUMNS, EvalOptions, evaluate, make_options
 from backend.io import find_maps, read_map, write_map
 from backend.latent_map import LatentMap, MapMeta
 
@@ -27,7 +27,7 @@ bed
 place to sit: chair, sofa, stool, seating
 """
 N_QUERIES = 7
-MODES = ("segmentation", "vlmaps", "threshold")
+MODES = EvalOptions().modes  # the default modes of a run
 
 
 @pytest.fixture(scope="module")

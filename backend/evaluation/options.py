@@ -1,0 +1,214 @@
+"""Every choice an evaluation run makes: :class:`EvalOptions`, its two presets, its validation,
+and the queries (query sets, query files)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from ..errors import LSMError
+from ..labels import LabelSet
+from ..query import PostProcess, QueryParams, mode_names
+
+PRESETS = ("paper", "reference")
+QUERY_SETS = ("mpcat40", "mpcat40+void")
+
+
+@dataclass(frozen=True)
+class Query:
+    """A query text and the label ids that are its ground truth."""
+
+    text: str
+    labels: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """Every choice an evaluation run makes. :func:`make_options` builds the two presets.
+
+    - ``modes``: query modes evaluated (methods.md §2).
+    - ``queries``: ``"mpcat40"`` (the 40 labels wall..misc), ``"mpcat40+void"`` (all 42 labels,
+      void and unlabeled included, as the reference code averages) or a tuple of :class:`Query`.
+    - ``templates``: template set of the text embeddings for threshold / vlmaps / relevancy;
+      ``segmentation_templates`` the one for segmentation (None: the same).
+    - ``threshold``: tau of ``threshold`` mode. Threshold-free summaries use the same scores.
+    - ``negatives``, ``postprocess``: vlmaps mode (``other`` / ``labels``; ``3d`` / ``topdown`` / ``none``).
+    - ``absent``: ``skip`` (paper: rows with an empty truth are not averaged) or ``zero``.
+    - ``include_void``: void/unlabeled voxels count as negatives instead of being excluded.
+    - ``subsample`` (ratio, None = every voxel), ``subsample_min``, ``seed``: §4.1 sampling of the
+      embedding sets; ``normalise``: L2-normalise embeddings before dispersions and W2.
+    - ``w2_mean_term``: ``squared`` (paper) or ``norm`` (reference code).
+    - ``resolutions``: cell sizes of the sweep (§6); sizes that are not an integer multiple of a
+      map's cell size are skipped for that map and listed in ``EvalResult.skipped``.
+    """
+
+    preset: str = "paper"
+    modes: tuple[str, ...] = ("segmentation", "vlmaps", "threshold")
+    queries: str | tuple[Query, ...] = "mpcat40"
+    templates: str = "none"
+    segmentation_templates: str | None = None
+    threshold: float = 0.25
+    negatives: str = "other"
+    postprocess: str = "3d"
+    absent: str = "skip"
+    include_void: bool = False
+    subsample: float | None = 0.1
+    subsample_min: int = 10
+    seed: int = 0
+    normalise: bool = False
+    w2_mean_term: str = "squared"
+    resolutions: tuple[float, ...] = (0.05, 0.1, 0.2)
+    otsu_bins: int = 256
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if not isinstance(self.queries, str):
+            d["queries"] = [{"text": q.text, "labels": list(q.labels)} for q in self.queries]
+        d["modes"] = list(self.modes)
+        d["resolutions"] = list(self.resolutions)
+        return d
+
+    def query_params(self, text: str, mode: str) -> QueryParams:
+        """The query of ``text`` in ``mode`` under these options (segmentation may have its own
+        template set: ``segmentation_templates``)."""
+        templates = {"segmentation": self.segmentation_templates}.get(mode) or self.templates
+        return QueryParams(text, mode=mode, templates=templates, threshold=self.threshold, negatives=self.negatives,
+                           postprocess=PostProcess(where=self.postprocess))
+
+
+def make_options(name: str = "paper", **overrides) -> EvalOptions:
+    """Options of a preset with explicit ``overrides`` (None values are ignored).
+
+    ``paper``: the paper's text (methods.md §2-7). ``reference``: every compatibility option of
+    methods.md §8 at once: W2 mean term ``norm``; vlmaps with ``negatives=labels``, the 63 VLMaps
+    templates and ``postprocess=topdown``; segmentation with bare names; macro averages over 42
+    labels with absent labels as 0 (``absent=zero``, ``include_void``); every voxel (no
+    subsampling) and raw embeddings.
+    """
+    if name == "paper":
+        base = EvalOptions()
+    elif name == "reference":
+        base = EvalOptions(preset="reference", queries="mpcat40+void", templates="vlmaps",
+                           segmentation_templates="none",
+                           negatives="labels", postprocess="topdown", absent="zero", include_void=True,
+                           subsample=None, normalise=False, w2_mean_term="norm")
+    else:
+        raise LSMError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}", field="preset")
+    opts = replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    validate(opts)
+    return opts
+
+
+def resolve_options(options: EvalOptions | None, *, preset: str | None, subsample, **overrides) -> EvalOptions:
+    """The options of a run: ``options`` or ``preset`` (default "paper"), with the keyword
+    ``overrides`` of :func:`backend.evaluation.evaluate` (None: not given) and ``subsample``
+    ("default": the preset's; None: every voxel)."""
+    over = {k: v for k, v in overrides.items() if v is not None}
+    if "modes" in over:
+        over["modes"] = tuple(over["modes"])
+    if "queries" in over and not isinstance(over["queries"], str):
+        over["queries"] = tuple(over["queries"])
+    if "seed" in over:
+        over["seed"] = int(over["seed"])
+    if "resolutions" in over:
+        over["resolutions"] = tuple(float(r) for r in over["resolutions"])
+    if options is None:
+        opts = make_options(preset or "paper", **over)
+    else:
+        if preset is not None and preset != options.preset:
+            raise LSMError(f"options are of preset {options.preset!r} but preset {preset!r} was asked", field="preset")
+        opts = replace(options, **over)
+    if subsample != "default":
+        opts = replace(opts, subsample=subsample)
+    validate(opts)
+    return opts
+
+
+def validate(o: EvalOptions) -> None:
+    """Raise :class:`LSMError` naming the first option that is not valid."""
+    known = mode_names()
+    bad = [m for m in o.modes if m not in known]
+    if bad or not o.modes:
+        raise LSMError(f"unknown mode {', '.join(bad) or '(none)'}; expected some of {', '.join(known)}", field="modes")
+    if o.absent not in ("skip", "zero"):
+        raise LSMError(f"unknown absent policy {o.absent!r}; expected skip or zero", field="absent")
+    if o.w2_mean_term not in ("squared", "norm"):
+        raise LSMError(f"unknown w2_mean_term {o.w2_mean_term!r}; expected squared or norm", field="w2_mean_term")
+    if o.subsample is not None and not (0 < o.subsample <= 1):
+        raise LSMError(f"subsample ratio must be in (0, 1], got {o.subsample}", field="subsample")
+    if not all(r > 0 and math.isfinite(r) for r in o.resolutions):
+        raise LSMError(f"resolutions must be positive cell sizes in metres, got {list(o.resolutions)}",
+                       field="resolutions")
+    try:  # the query options, checked as every query of the run will be
+        for mode in o.modes:
+            o.query_params("", mode)
+    except LSMError as e:
+        field = {"postprocess.where": "postprocess"}.get(e.field, e.field)
+        raise LSMError(e.detail, field=field) from None
+
+
+def label_queries(ls: LabelSet, include_void: bool = False) -> tuple[Query, ...]:
+    """One query per label of ``ls`` (1..40 for mpcat40; with ``include_void`` also 0 and 41)."""
+    ids = list(range(len(ls))) if include_void else ls.query_ids
+    return tuple(Query(ls.names[i], (i,)) for i in ids)
+
+
+def query_set(o: EvalOptions, ls: LabelSet) -> tuple[Query, ...]:
+    """The queries of a run: a named query set of ``ls`` or the explicit list of ``o.queries``."""
+    if isinstance(o.queries, str):
+        if o.queries not in QUERY_SETS:
+            raise LSMError(f"unknown query set {o.queries!r}; expected {' or '.join(QUERY_SETS)} or a list of "
+                           f"queries", field="queries")
+        return label_queries(ls, include_void=o.queries.endswith("+void"))
+    qs = tuple(o.queries)
+    if not qs:
+        raise LSMError("empty query list", field="queries")
+    return qs
+
+
+def load_queries(path: str | Path, ls: LabelSet) -> tuple[Query, ...]:
+    """Read a query file: one query per line, ``text`` or ``text: label, label, ...``.
+
+    A bare ``text`` must be a label name (its ground truth is that label); with ``:`` the labels
+    after it are the ground truth (e.g. ``place to sit: chair, sofa, stool, seating``). Blank
+    lines and lines starting with ``#`` are ignored.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise LSMError(f"cannot read the query file ({e.__class__.__name__}: {e})", path=p, field="queries") from None
+    out = []
+    for k, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        q, sep, gt = line.partition(":")
+        q = q.strip()
+        if not q:
+            raise LSMError(f"line {k}: empty query text", path=p, field="queries")
+        if sep:
+            names = [g.strip() for g in gt.split(",") if g.strip()]
+            if not names:
+                raise LSMError(f"line {k}: no ground-truth labels after ':'", path=p, field="queries")
+            ids = []
+            for g in names:
+                i = ls.find(g)
+                if i is None:
+                    raise LSMError(f"line {k}: unknown label {g!r}; expected {ls.name} names", path=p, field="queries")
+                ids.append(i)
+        else:
+            i = ls.find(q)
+            if i is None:
+                raise LSMError(f"line {k}: {q!r} is not a {ls.name} label; give its ground truth as "
+                               f"'{q}: label, label'", path=p, field="queries")
+            ids = [i]
+        out.append(Query(q, tuple(dict.fromkeys(ids))))
+    if not out:
+        raise LSMError("the query file has no queries", path=p, field="queries")
+    return tuple(out)
+
+
+__all__ = ["PRESETS", "QUERY_SETS", "EvalOptions", "Query", "label_queries", "load_queries", "make_options",
+           "query_set", "resolve_options", "validate"]
