@@ -45,11 +45,16 @@ def _segmentation(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams,
     return Scored(cos[:, col] - others.max(axis=1), pred == target, predicted=pred)
 
 
+def _segment_once(m: LatentMap, encoder: TextEncoder, p: QueryParams, texts: list[str], cache) -> None:
+    if cache is not None and any(label_of(m, t) is not None for t in texts):
+        cache.predicted(m, encoder, p.templates)
+
+
 register_mode(QueryMode(
     "segmentation", "Segmentation",
     "every voxel gets its best-matching label (the query itself competes when it is not a label name); "
     "matches = voxels labelled with the query", options=("templates",), score_name=SCORE_NAME,
-    compute=_segmentation))
+    compute=_segmentation, prepare=_segment_once))
 
 
 # ---------------------------------------------------------------------------------- threshold

@@ -58,6 +58,8 @@ class QueryMode:
       already compatible with the map; ``cache`` a SegmentationCache or None.
     - ``movable`` / ``mask_at``: the option that moves the mask without new scores (a threshold)
       and ``mask_at(scores, value, m) -> mask``, the same formula ``compute`` uses.
+    - ``prepare(m, encoder, params, texts, cache)``: optional work shared by the queries ``texts``
+      of one map, done once before them (segmentation: segment the map into ``cache``).
     """
 
     name: str
@@ -68,6 +70,7 @@ class QueryMode:
     compute: Callable[..., Scored]
     movable: str | None = None
     mask_at: Callable[[np.ndarray, float, LatentMap], np.ndarray] | None = None
+    prepare: Callable[..., None] | None = None
 
     def __post_init__(self):
         if (self.movable is None) != (self.mask_at is None):
@@ -85,6 +88,11 @@ class QueryMode:
         out = self.compute(m, text, encoder, params, cache)
         return QueryResult(text, self.name, np.asarray(out.scores, dtype=np.float32), out.mask, self.score_name,
                            raw_mask=out.raw_mask, predicted=out.predicted, options=params.options_of(self.options))
+
+    def prepare_map(self, m: LatentMap, params, encoder: TextEncoder, texts, *, cache=None) -> None:
+        """Do the per-map work this mode's queries ``texts`` share (nothing for most modes)."""
+        if self.prepare is not None:
+            self.prepare(m, encoder, params, list(texts), cache)
 
     def remask(self, result: QueryResult, value: float, m: LatentMap) -> np.ndarray:
         """The mask of ``result`` with the movable option at ``value`` (no new scores)."""
