@@ -23,6 +23,7 @@ from plotly.offline import get_plotlyjs
 
 from backend.errors import LSMError
 from backend.io.atomic import atomic_path
+from backend.jsonsafe import clean
 from backend.progress import Progress, tick
 
 from . import figures as F
@@ -166,7 +167,7 @@ def report_html(tables: Mapping, figs: Mapping[str, go.Figure], *, simulated: bo
         n_maps=len(maps), preset=str(opts.get("preset", "")), modes=", ".join(opts.get("modes", [])),
         version=str(vers.get("lsm_inspector", "")), nav=nav, map_columns=MAP_COLUMNS,
         map_rows=[[_cell(r.get(c)) for c in MAP_COLUMNS] for r in maps], sections=sections,
-        options_json=json.dumps(opts, indent=1), versions_json=json.dumps(vers, indent=1),
+        options_json=json.dumps(clean(opts), indent=1), versions_json=json.dumps(clean(vers), indent=1),
         skipped=(tables.get("skipped") or [])[:200])
 
 

@@ -185,3 +185,11 @@ def test_header_and_label_counts_read_no_feature(tmp_path, capsys):
         f["labels"][3] = 99
     with pytest.raises(LSMError, match=r"m.lsm.h5: labels: ids must be in 0..41 \(mpcat40\), got 0..99"):
         read_label_counts(p)
+
+
+def test_extra_with_numpy_values_and_nan_is_written_as_json(tmp_path):
+    m = LatentMap(np.array([[0, 0, 0]]), np.ones((1, 4), np.float32), 0.1,
+                  meta=MapMeta(extra={"k": np.float32(0.5), "n": np.int64(3), "gap": float("nan"),
+                                      "rows": np.arange(2)}))
+    r = read_map(write_map(m, tmp_path / "x.lsm.h5"))
+    assert r.meta.extra == {"k": 0.5, "n": 3, "gap": None, "rows": [0, 1]}

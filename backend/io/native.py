@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import LSMError
+from ..jsonsafe import clean
 from ..labels import get_label_set
 from ..latent_map import LatentMap, MapMeta
 from ..progress import Progress, tick
@@ -70,7 +71,7 @@ def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> P
             a["scene"] = m.meta.scene
             a["sources"] = json.dumps(list(m.meta.sources))
             a["simulated"] = bool(m.meta.simulated)
-            a["extra"] = json.dumps(m.meta.extra, sort_keys=True)
+            a["extra"] = json.dumps(clean(m.meta.extra), sort_keys=True)  # numpy values and NaN allowed
             a["created_by"] = f"lsm-inspector {__version__}"
             h.create_dataset("indices", data=m.indices.astype(np.int32))
             f = h.create_dataset("features", shape=m.features.shape, dtype=m.features.dtype)
