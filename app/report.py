@@ -3,8 +3,8 @@
 ``report.html`` (the Jinja2 template ``app/templates/report.html.j2``) inlines plotly.js from the
 installed plotly package (no CDN, no network) and every figure of :mod:`app.figures`;
 ``figures/<name>.png`` and ``.svg`` are rendered by kaleido with the system Chromium
-(``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be fetched from a CDN). When any map is simulated, the page says so at the top, in every section
-and on every figure.
+(``/usr/bin/chromium``, or ``$BROWSER_PATH``), MathJax off (it would be fetched from a CDN).
+When any map is simulated, the page says so at the top, in every section and on every figure.
 """
 
 from __future__ import annotations

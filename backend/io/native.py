@@ -162,7 +162,8 @@ def read_header(path: str | Path) -> MapHeader:
             meta = _meta(h, path)
             return MapHeader(path=path, scene=meta.scene, method=meta.method, encoder=meta.encoder,
                              label_set=meta.label_set, cell_size=_attr(h, path, "cell_size", float),
-                             origin=tuple(float(x) for x in _attr(h, path, "origin", "vec3")), n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
+                             origin=tuple(float(x) for x in _attr(h, path, "origin", "vec3")),
+                             n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
                              simulated=meta.simulated, has_labels="labels" in h, has_instances="instances" in h,
                              has_rgb="rgb" in h, has_weights="weights" in h,
                              format_version=int(h.attrs.get("format_version", -1)))
