@@ -23,5 +23,10 @@ def torch_threads(n: int):
 
 
 def single_thread_worker() -> None:
-    """``ThreadPoolExecutor(initializer=...)`` of workers that run torch on one thread each."""
+    """``ThreadPoolExecutor(initializer=...)`` of workers that run torch on one thread each.
+
+    ``get_num_threads`` first: it runs torch's per-thread start-up, which would otherwise run at
+    the thread's first torch call and reset the count set here.
+    """
+    torch.get_num_threads()
     torch.set_num_threads(1)
