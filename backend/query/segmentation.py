@@ -58,20 +58,28 @@ def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extr
 
 
 class _Entry:
-    """One map's segmentation: predictions, cosines, and (on the first query) the best two
-    cosines of every voxel, so a query's score is one comparison per voxel."""
+    """One map's segmentation: predictions, cosines per candidate (K, N; a row per label, so a
+    query reads one contiguous row) and, on the first query, the best two cosines of every voxel,
+    so a query's score is one comparison per voxel."""
 
     def __init__(self, m: LatentMap, pred: np.ndarray, cos: np.ndarray):
         self.map_ref = weakref.ref(m)
-        self.pred, self.cos = pred, cos
+        self.pred = pred
+        self.cos_t = np.ascontiguousarray(cos.T)
         self.top: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.lock = threading.Lock()
 
-    def best_two(self):
+    def best_two(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(argmax, best, second best) cosine of every voxel over the candidates."""
         with self.lock:
             if self.top is None:
-                top2 = -np.partition(-self.cos, 1, axis=1)[:, :2]  # best and second-best cosine of each voxel
-                self.top = (np.argmax(self.cos, axis=1), top2[:, 0].copy(), top2[:, 1].copy())
+                c = self.cos_t
+                best = c[0].copy()
+                second = np.full_like(best, -np.inf)
+                for row in c[1:]:
+                    np.maximum(second, np.minimum(best, row), out=second)
+                    np.maximum(best, row, out=best)
+                self.top = (np.argmax(c, axis=0), best, second)
             return self.top
 
 
@@ -128,6 +136,6 @@ class SegmentationCache:
         arg1, best1, best2 = entry.best_two()
         col = label_candidates(m)[0].index(lab)
         others = np.where(arg1 == col, best2, best1)
-        s = (entry.cos[:, col] - others).astype(np.float32)
+        s = entry.cos_t[col] - others  # float32 like the cosines
         return QueryResult(text, "segmentation", s, entry.pred == lab, SCORE_NAME, predicted=entry.pred,
                            options={"templates": templates})
