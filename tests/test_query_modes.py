@@ -129,7 +129,8 @@ def test_a_registered_mode_reaches_every_front_end(anti_mode, minilm, tmp_path, 
     parser = build_parser()
     qp = parser._subparsers._group_actions[0].choices["query"]
     mode_action = next(a for a in qp._actions if "--mode" in a.option_strings)
-    assert "anti" in mode_action.choices and "anti: test mode: the voxels least like the query" in " ".join(qp.format_help().split())
+    assert "anti" in mode_action.choices
+    assert "anti: test mode: the voxels least like the query" in " ".join(qp.format_help().split())
     m = labelled_map(minilm, labels=("sofa", "toilet", "wall"), n=300)
     path = str(write_map(m, tmp_path / "m.lsm.h5"))
     assert main(["query", path, "sofa", "--mode", "anti", "--threshold", "-0.2", "--json"]) == 0

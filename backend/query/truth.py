@@ -79,7 +79,8 @@ def _label_ids(m: LatentMap, labels: Sequence[str | int]) -> list[int]:
     return ids
 
 
-def truth_mask(m: LatentMap, labels: Sequence[str | int], *, include_void: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def truth_mask(m: LatentMap, labels: Sequence[str | int], *,
+               include_void: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth of a query given as a set of labels (names or ids).
 
     Returns ``(truth, evaluated)``: truth = label in the set; evaluated excludes void and
