@@ -14,8 +14,10 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-MATCH = "#ff7f0e"  # matching pairs / matches (orange)
-NON_MATCH = "#1f77b4"  # non-matching pairs / non-matches (blue)
+from app.viewer import colours
+
+MATCH = colours.hex_of(colours.MATCH)  # matching pairs / matches (orange)
+NON_MATCH = colours.hex_of(colours.NON_MATCH)  # non-matching pairs / non-matches (blue)
 PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
            "#17becf"]
 SIM_NOTE = "SIMULATED maps (procedural houses, simulated mapping methods) - not real scans"

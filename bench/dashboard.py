@@ -2,8 +2,9 @@
 
 The map is a sample map (``backend.samples.generate_samples``: one simulated house, vlmaps-sim,
 minilm 384-d features) at the cell size that gives about 300k voxels (0.033 m: 321,860 voxels);
-a real dashboard (uvicorn + viser) serves it and a websocket client connected through the
-dashboard's ``/viewer`` proxy stands in for the browser's 3D view.
+a real dashboard (uvicorn + viser) serves it, the benchmark is one browser tab (session), and a
+websocket client connected through the dashboard's ``/viewer/s/<session>`` proxy path (reporting a
+camera, as a browser does) stands in for that tab's 3D view.
 
 Measured for 50 different queries (warm text cache: every text was embedded before timing, by a
 pass of threshold-mode queries; no query result is cached anywhere, so the timed queries compute
@@ -30,6 +31,7 @@ import sys
 import tempfile
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -94,14 +96,20 @@ def make_map(path: Path, n_target: int, seed: int = 0) -> Path:
 
 
 class StandInViewer:
-    """A websocket client on the dashboard's /viewer proxy that timestamps every message."""
+    """A websocket client on a tab's /viewer/s/<session> proxy path that timestamps every message."""
 
     def __init__(self, url: str) -> None:
+        import msgspec
         import viser
         import websockets.sync.client
+        from viser import _messages
 
         self.ws = websockets.sync.client.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
                                                  open_timeout=20)
+        cam = _messages.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(3.0, -3.0, 3.0), fov=1.2, near=0.01,
+                                            far=1000.0, image_height=600, image_width=960, look_at=(0.0, 0.0, 0.0),
+                                            up_direction=(0.0, 0.0, 1.0))
+        self.ws.send(msgspec.msgpack.encode(cam.as_serializable_dict()))  # viser's clients count once they report one
         self.times: list[float] = []
         self.sizes: list[int] = []
         self._lock = threading.Lock()
@@ -183,11 +191,12 @@ def main() -> int:
     assert len(queries) == 50
     dash = Dashboard([path], host="127.0.0.1", port=0).start()
     try:
-        c = httpx.Client(base_url=dash.url, timeout=120)
+        sid = uuid.uuid4().hex
+        c = httpx.Client(base_url=dash.url, timeout=120, headers={"X-LSM-Session": sid})
         while not c.get("/api/status").json()["ready"]:
             time.sleep(0.2)
         c.post("/api/view", json={"main_id": path.name.removesuffix(".lsm.h5")})
-        viewer = StandInViewer(dash.url.replace("http://", "ws://") + "viewer")
+        viewer = StandInViewer(dash.url.replace("http://", "ws://") + f"viewer/s/{sid}")
         time.sleep(1.0)
         print(f"dashboard {dash.url}  viser 127.0.0.1:{dash.viewer.port}  torch threads: "
               f"{__import__('torch').get_num_threads()}  cpu count: {os.cpu_count()}")

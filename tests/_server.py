@@ -113,6 +113,80 @@ def running_dashboard(maps, **kwargs):
         dash.stop()
 
 
+def session_headers(sid: str | None = None) -> dict:
+    """The header of one browser tab (a fresh session id unless ``sid`` is given)."""
+    import uuid
+
+    return {"X-LSM-Session": sid or uuid.uuid4().hex}
+
+
+def viser_frame(raw: bytes) -> list[dict]:
+    """The messages of one frame viser sends a client (zstd-compressed msgpack; binary buffers appended)."""
+    import msgspec
+    import zstandard
+
+    n, nc = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+    inner = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + nc], max_output_size=n))
+    return list(inner["messages"])
+
+
+class ViewerClient:
+    """A stand-in for a tab's 3D view: a websocket on the dashboard's viewer proxy at ``path``
+    (e.g. ``/viewer/s/<sid>``) that reports a camera (viser counts a client as connected only
+    then) and keeps every frame it receives."""
+
+    def __init__(self, base_url: str, path: str, *, position=(3.0, -3.0, 3.0), look_at=(0.0, 0.0, 0.0)) -> None:
+        import threading
+
+        import viser
+        import websockets.sync.client
+
+        url = base_url.replace("http://", "ws://").rstrip("/") + path
+        self.ws = websockets.sync.client.connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                                                 open_timeout=20)
+        self.frames: list[bytes] = []
+        self._lock = threading.Lock()
+        self._stop = False
+        self.send_camera(position, look_at)
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def send_camera(self, position, look_at, *, up=(0.0, 0.0, 1.0), fov=1.2, width=640, height=480) -> None:
+        import msgspec
+        from viser import _messages
+
+        m = _messages.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=tuple(map(float, position)), fov=fov,
+                                          near=0.01, far=1000.0, image_height=height, image_width=width,
+                                          look_at=tuple(map(float, look_at)), up_direction=tuple(map(float, up)))
+        self.ws.send(msgspec.msgpack.encode(m.as_serializable_dict()))
+
+    def _run(self) -> None:
+        while not self._stop:
+            try:
+                raw = self.ws.recv(timeout=0.3)
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - closed
+                return
+            with self._lock:
+                self.frames.append(raw)
+
+    def raw(self) -> list[bytes]:
+        with self._lock:
+            return list(self.frames)
+
+    def messages(self) -> list[dict]:
+        return [m for raw in self.raw() for m in viser_frame(raw)]
+
+    def has_bytes(self, data: bytes) -> bool:
+        """Whether some frame carries ``data`` (e.g. a colour array's bytes, sent raw)."""
+        return any(data in raw for raw in self.raw())
+
+    def close(self) -> None:
+        self._stop = True
+        self.ws.close()
+
+
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--enable-unsafe-swiftshader"]

@@ -25,6 +25,11 @@ def register(sub) -> None:
                    help="folder of an `lsm eval` run for the distinctness panels (default: computed on first need "
                         "and cached beside the maps)")
     p.add_argument("--export-dir", default=None, help="folder for exports saved by the server (default ./exports)")
+    p.add_argument("--session-timeout", type=float, default=1800.0, metavar="S",
+                   help="drop a browser tab's session after S seconds without requests, viewer or event stream "
+                        "(default 1800)")
+    p.add_argument("--max-sessions", type=int, default=64, metavar="N",
+                   help="at most N sessions (tabs) at once; the least recently used is dropped first (default 64)")
     p.set_defaults(func=run)
 
 
@@ -58,11 +63,13 @@ def run(args) -> int:
     t0 = time.time()
     maps = args.maps or [ensure_samples(sample_dir())]
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
-                     eval_dir=args.eval_dir, export_dir=args.export_dir)
-    n = len(dash.state.infos)
-    sim = sum(i.simulated for i in dash.state.infos.values())
+                     eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
+                     max_sessions=args.max_sessions)
+    infos = dash.services.catalogue.infos
+    n = len(infos)
+    sim = sum(i.header.simulated for i in infos.values())
     print(f"LSM Inspector: {n} map{'s' if n != 1 else ''}{f' ({sim} simulated)' if sim else ''}; "
-          f"viewer on 127.0.0.1:{dash.viewer.port} (proxied under /viewer/)", flush=True)
+          f"viewer on 127.0.0.1:{dash.viewer.port} (proxied under /viewer/); one session per browser tab", flush=True)
     print(f"  open {dash.url}   (API: {dash.url}docs; Ctrl-C stops)   [{time.time() - t0:.1f} s]", flush=True)
     try:
         dash.serve()

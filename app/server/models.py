@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
-Mode = Literal["threshold", "vlmaps", "segmentation", "relevancy"]
-ColourBy = Literal["match", "score", "gt", "rgb", "confusion"]
+from backend.query import query_schema
+
+from app.services.colouring import SCORE_RANGES
+from app.services.exports import KINDS
+from app.services.session import CUT_MODES
+from app.viewer.colours import COLOUR_MODES
+
+ColourBy = Literal[COLOUR_MODES]
 Vec3 = list[float]
 
 
@@ -61,7 +67,7 @@ class ViewRequest(BaseModel):
 
 class CutRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    mode: Literal["auto", "none", "height"] = Field(description="auto: hide the ceiling (GT labels); none: show all")
+    mode: Literal[CUT_MODES] = Field(description="auto: hide the ceiling (GT labels); none: show all; height: cut at z")
     z: Optional[float] = Field(None, description="mode=height: hide voxels above this world height (m)")
 
 
@@ -97,40 +103,62 @@ class StatusResponse(BaseModel):
     viewer_clients: int
     uptime_s: float
     viewer_port: Optional[int] = None
+    sessions: int = Field(0, description="live sessions (browser tabs)")
 
 
 # ------------------------------------------------------------------------------------- query
-class PostProcessOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    where: Literal["3d", "topdown", "none"] = Field("3d", description="3D grid, 2D top-down (reference code), or off")
-    closing: bool = Field(True, description="binary closing, 3 iterations, 6-connected cross")
-    blur: bool = Field(True, description="Gaussian blur of the mask, sigma 0.8 voxels")
-    threshold: bool = Field(True, description="blurred mask > 0.5")
-    dilation: bool = Field(True, description="binary dilation, 1 iteration")
+def _field(opt: dict) -> tuple[Any, Any]:
+    """(type, Field) of one option of ``backend.query.query_schema()``."""
+    kind, default, desc = opt["type"], opt["default"], opt.get("help")
+    if kind == "choice":
+        return Literal[tuple(opt["choices"])], Field(default, description=desc)
+    if kind == "bool":
+        return bool, Field(default, description=desc)
+    if kind == "float":
+        return float, Field(default, description=desc, ge=opt.get("min"), le=opt.get("max"),
+                            gt=opt.get("min_exclusive"))
+    if kind == "texts":
+        return list[str], Field(default_factory=lambda d=tuple(default): list(d), description=desc,
+                                max_length=opt.get("max_items"))
+    raise ValueError(f"option {opt['name']}: no request field for type {kind!r}")
 
 
-class GroundTruth(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    mode: Literal["auto", "labels", "none"] = Field(
-        "auto", description="auto: the query's label when the text is a label name; labels: the given set; none")
-    labels: list[str] = Field(default_factory=list, max_length=64, description="label names for mode=labels")
-    include_void: bool = Field(False, description="count void/unlabeled voxels as negatives")
+def _group(name: str, options: list[dict], doc: str) -> type[BaseModel]:
+    """A request model of the options whose schema names are ``<name>.*`` (nested in the body)."""
+    fields = {o["name"].split(".", 1)[1]: _field(o) for o in options}
+    return create_model(name, __config__=ConfigDict(extra="forbid"), __doc__=doc, **fields)
 
 
-class QueryRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    text: str = Field(max_length=1000, description="the query, e.g. 'sofa' or 'place to sit'")
-    map_id: Optional[str] = Field(None, description="switch the main map first (default: the shown one)")
-    mode: Mode = "vlmaps"
-    templates: Literal["none", "openscene", "vlmaps"] = "none"
-    threshold: float = Field(0.25, description="threshold mode: cosine cut-off tau")
-    negatives: Literal["other", "labels"] = Field("other", description="vlmaps mode: 'other' or every label + other")
-    postprocess: PostProcessOptions = Field(default_factory=PostProcessOptions)
-    relevancy_negatives: list[str] = Field(default_factory=lambda: ["object", "things", "stuff", "texture"],
-                                           max_length=32, description="relevancy mode: canonical negatives")
-    temperature: float = Field(0.1, gt=0, le=100, description="relevancy mode: softmax temperature T")
-    cutoff: float = Field(0.5, description="relevancy mode: mask = relevancy >= cutoff")
-    gt: GroundTruth = Field(default_factory=GroundTruth)
+def query_request_model() -> type[BaseModel]:
+    """``QueryRequest`` generated from ``backend.query.query_schema()``: one field per option (dotted
+    names nested: ``postprocess.closing`` is ``postprocess: {closing}``), ``gt`` from the truth
+    options, plus the text and the optional ``map_id``. Nothing here lists a mode or an option."""
+    schema = query_schema()
+    top: dict[str, Any] = {}
+    groups: dict[str, list[dict]] = {}
+    for o in schema["options"]:
+        head, dot, _ = o["name"].partition(".")
+        if dot:
+            groups.setdefault(head, []).append(o)
+        else:
+            top[o["name"]] = _field(o)
+    for head, opts in groups.items():
+        model = _group(head.title().replace("_", "") + "Options", opts, f"the {head} options")
+        top[head] = (model, Field(default_factory=model))
+    truth = _group("GroundTruth", schema["truth"], "where the query's ground truth comes from")
+    text = schema["text"]
+    return create_model(
+        "QueryRequest", __config__=ConfigDict(extra="forbid"),
+        __doc__="A query: the text, its mode and options (backend.query.QueryParams), the ground truth.",
+        text=(str, Field(max_length=text["max_length"], description=text["help"])),
+        map_id=(Optional[str], Field(None, description="switch the main map first (default: the shown one)")),
+        mode=(Literal[tuple(m["name"] for m in schema["modes"])],
+              Field(schema["default_mode"], description="; ".join(f"{m['name']}: {m['help']}"
+                                                                   for m in schema["modes"]))),
+        gt=(truth, Field(default_factory=truth)), **top)
+
+
+QueryRequest = query_request_model()
 
 
 class Metrics(BaseModel):
@@ -155,6 +183,7 @@ class SlotResult(BaseModel):
     metrics: Optional[Metrics] = None
     gt_labels: Optional[list[str]] = None
     gt_note: Optional[str] = None
+    warning: Optional[str] = Field(None, description="set when the mask covers more than half of the map")
     timing: dict[str, float] = Field(default_factory=dict)
 
 
@@ -167,7 +196,7 @@ class LegendItem(BaseModel):
 class Colorbar(BaseModel):
     min: float
     max: float
-    range: Literal["query", "fixed"]
+    range: Literal[SCORE_RANGES]
     label: str
     stops: list[str]
 
@@ -178,13 +207,15 @@ class Legend(BaseModel):
     items: list[LegendItem]
     colorbar: Optional[Colorbar] = None
     note: Optional[str] = None
+    seq: int = Field(0, description="number of the colour request now shown: of overlapping requests the "
+                                    "latest wins, so an answer with a lower seq than one already seen is stale")
 
 
 class QueryResponse(BaseModel):
     main_id: str
     compare_id: Optional[str]
     colour_by: str
-    query: Optional[dict[str, Any]]
+    query: Optional[dict[str, Any]] = Field(description="QueryParams.to_dict() plus gt (TruthParams.to_dict())")
     slots: list[SlotResult]
     legend: Optional[Legend] = None
     timing_ms: dict[str, Any] = Field(default_factory=dict,
@@ -199,7 +230,7 @@ class ThresholdRequest(BaseModel):
 class ColourRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     colour_by: ColourBy
-    score_range: Optional[Literal["query", "fixed"]] = Field(
+    score_range: Optional[Literal[SCORE_RANGES]] = Field(
         None, description="heat-map range: per query (1st-99th percentile) or fixed")
     fixed_range: Optional[tuple[float, float]] = None
 
@@ -378,7 +409,7 @@ class EvalResponse(JobStatus):
 
 class ExportRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["png", "ply", "csv", "json"]
+    kind: Literal[KINDS]
     name: Optional[str] = Field(None, description="file name stem: letters, digits, '.', '_', '-'")
     width: Optional[int] = Field(None, ge=64, le=4096)
     height: Optional[int] = Field(None, ge=64, le=4096)
@@ -388,3 +419,44 @@ class ExportResponse(BaseModel):
     kind: str
     path: str
     bytes: int
+
+
+# ------------------------------------------------------------------------------------- sessions
+class SchemaResponse(BaseModel):
+    query: dict[str, Any] = Field(description="backend.query.query_schema(): modes, options, ground-truth options")
+    colour_modes: list[str]
+    cut_modes: list[str]
+
+
+class SessionState(BaseModel):
+    id: str
+    main_id: str
+    compare_id: Optional[str]
+    query: Optional[dict[str, Any]] = Field(description="QueryParams.to_dict() of the current query, null before one")
+    gt: dict[str, Any] = Field(description="TruthParams.to_dict()")
+    colour_by: str
+    score_range: str
+    fixed_range: list[float]
+    colour_seq: int
+    cut: CutState
+    camera: Optional[dict[str, Any]]
+    following: Optional[str] = Field(description="the session this tab follows (read-only), or null")
+    followers: int
+    viewer_clients: int
+
+
+class SessionEntry(BaseModel):
+    id: str
+    label: str = Field(description="query text and main map")
+    viewer_clients: int
+    idle_s: float
+    following: Optional[str] = None
+
+
+class SessionsResponse(BaseModel):
+    sessions: list[SessionEntry]
+
+
+class FollowRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    presenter: Optional[str] = Field(description="session id to follow (read-only mirror), or null to stop")

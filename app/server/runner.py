@@ -8,7 +8,14 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import uvicorn
+
 from backend.errors import LSMError
+
+from app.services import Services
+from app.viewer import Viewer
+
+from .main import create_app
 
 WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
 
@@ -30,7 +37,7 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 class Dashboard:
-    """The whole dashboard: AppState + viser Viewer + uvicorn serving the FastAPI app.
+    """The whole dashboard: Services + viser Viewer + uvicorn serving the FastAPI app.
 
     ``Dashboard(maps).start()`` runs uvicorn in a background thread (tests, benchmark);
     ``Dashboard(maps).serve()`` runs it in the calling thread until Ctrl-C (`lsm serve`).
@@ -39,22 +46,20 @@ class Dashboard:
     def __init__(self, maps: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8000,
                  encoder: str | None = None, force_encoder: bool = False, eval_dir: str | Path | None = None,
                  export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0,
-                 eval_options: dict | None = None) -> None:
-        import uvicorn
-
-        from app.server import create_app
-        from app.state import AppState
-        from app.viewer import Viewer
-
+                 eval_options: dict | None = None, session_timeout: float = 1800.0, max_sessions: int = 64) -> None:
         if port and not port_free(host, port):
             raise LSMError(f"port {port} on {host} is already in use; pass --port with a free port", field="--port")
         self.host, self.port = host, (port or free_port(host))
-        self.state = AppState(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
-                              export_dir=export_dir, eval_options=eval_options)
-        self.state.start_encoders()  # the slowest part of start-up: begin at once, in the background
-        self.viewer = Viewer(host="127.0.0.1", port=viewer_port)
-        self.state.attach_viewer(self.viewer)
-        self.app = create_app(self.state)
+        self.viewer = Viewer(host="127.0.0.1", port=viewer_port)  # loopback only: reached through the proxy
+        try:
+            self.services = Services(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
+                                     export_dir=export_dir, eval_options=eval_options, viewer=self.viewer,
+                                     session_timeout=session_timeout, max_sessions=max_sessions)
+        except BaseException:
+            self.viewer.stop()
+            raise
+        self.services.catalogue.start_encoders()  # the slowest part of start-up: begin at once, in the background
+        self.app = create_app(self.services)
         config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
                                 ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on")
         self.server = uvicorn.Server(config)
@@ -67,7 +72,7 @@ class Dashboard:
         return f"http://{self.host}:{self.port}/"
 
     def start(self, *, timeout: float = 30.0) -> "Dashboard":
-        self.state.start_background()
+        self.services.start_background()
         self._thread = threading.Thread(target=self.server.run, name="lsm-uvicorn", daemon=True)
         self._thread.start()
         t0 = time.time()
@@ -89,7 +94,7 @@ class Dashboard:
 
     def serve(self) -> None:
         """Run until Ctrl-C, then stop uvicorn and viser and free both ports."""
-        self.state.start_background()
+        self.services.start_background()
         try:
             self.server.run()
         finally:
@@ -102,7 +107,7 @@ class Dashboard:
         self.close()
 
     def close(self) -> None:
-        self.state.close()
+        self.services.close()
 
     def __enter__(self) -> "Dashboard":
         return self.start()

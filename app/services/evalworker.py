@@ -1,6 +1,6 @@
-"""Child process of the dashboard's background evaluation (see app/server/evalcache.py).
+"""Child process of the dashboard's background evaluation (see app/services/eval_panels.py).
 
-    python -m app.server.evalworker --out DIR --options JSON MAP...
+    python -m app.services.evalworker --out DIR --options JSON MAP...
 
 Runs ``backend.evaluation.evaluate`` on the maps, writes the `lsm eval` files into DIR (staged,
 atomic) and prints ``PROGRESS <fraction> <message>`` lines, then ``DONE``; an error is one line

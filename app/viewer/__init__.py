@@ -1,4 +1,5 @@
-"""The 3D view (viser): ``scene`` (the viewer and pointer geometry) and ``colours`` (the palette)."""
+"""The 3D view (viser): ``scene`` (server, per-client scenes), ``geometry`` (cameras, picking) and ``colours``."""
 
 from .colours import *  # noqa: F401,F403
+from .geometry import *  # noqa: F401,F403
 from .scene import *  # noqa: F401,F403

@@ -1,181 +1,132 @@
-"""The 3D view: a viser scene with one point cloud of voxel centres per shown map.
+"""The 3D view: one loopback viser server, and scenes that are local to the clients showing them.
 
-Written in viser's own style: :class:`Viewer` owns a loopback-only ``viser.ViserServer``;
-:meth:`Viewer.show` returns one small typed handle (:class:`MapCloud`) per map whose
-``colors`` can be reassigned later; every option is keyword-only with a default that works.
+Written in viser's own style: :class:`Viewer` owns a ``viser.ViserServer`` bound to 127.0.0.1;
+:meth:`Viewer.scene` returns a :class:`Scene` and :meth:`Scene.show` one small typed handle
+(:class:`MapCloud`) per map whose ``colors`` can be reassigned later; every option is
+keyword-only with a default that works.
 
-Two maps are compared side by side in the *same* scene: the second cloud is translated along +x
-next to the first, so one camera shows both and the views are synchronised by construction.
+Every node a scene adds is client-local (``client.scene``): a dashboard session's clouds, pick
+highlight, selection boxes, labels and camera reach that session's browser tabs only, and each
+client keeps its own handles. What is heavy is shared: the voxel centres of a map (one float32
+array per map, :class:`~app.viewer.geometry.GeometryCache`) are handed to every client's point
+cloud as the same array; a scene owns only its colours ((N, 3) uint8 per shown map).
 
-Pure helpers (no viser needed) colour voxels and find them from the viewer's pointer events:
-:func:`ray_pick` (a click ray -> the nearest voxel along it) and :func:`rect_select`
-(a screen rectangle under a camera -> the voxels whose centres project inside it).
+A browser's viser client connects its websocket at the path of its own page: the dashboard
+loads it at ``/viewer/s/<session>/``, proxies the socket to ``/s/<session>`` here, and
+:meth:`Viewer.client_session` reads the session back from that path.
+
+Two maps are compared side by side in the same scene: the second cloud is translated along +x
+next to the first (a node position, not a copy of its points), so one camera shows both.
 """
 
 from __future__ import annotations
 
+import logging
+import re
 import threading
 import time
-from dataclasses import dataclass
-from typing import Callable, Literal, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Literal, Sequence
 
 import numpy as np
+import viser
 
 from backend.latent_map import LatentMap
 
-from .colours import (COLOUR_MODES, FN, FP, HIGHLIGHT, MATCH, NO_RGB, NON_MATCH, NOT_EVALUATED, SELECTION, TN,  # noqa: F401
-                      TP, ColourBy, colour_confusion, colour_heat, colour_labels, colour_match, colour_rgb,
-                      heat_lut, hex_of)
+from .colours import HIGHLIGHT, SELECTION
+from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments
+
+__all__ = ["MapCloud", "Scene", "Viewer", "ceiling_cut", "client_request_path", "pose_of", "session_of_path",
+           "SESSION_RE"]
+
+log = logging.getLogger("lsm.viewer")
+
+SESSION_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
+_SESSION_PATH = re.compile(r"^/s/([A-Za-z0-9_-]{8,64})/?$")
+
+Preset = Literal["top", "oblique", "reset"]
+_ALL = frozenset({"clouds", "labels", "overlays", "camera"})
+_SHAPE = frozenset({"clouds", "labels", "overlays"})
+_OVERLAYS = frozenset({"overlays"})
 
 
 # ---------------------------------------------------------------------------------------------
-# Geometry of pointer events
+# viser internals (one place, so that a viser upgrade fails loudly here)
 
-def ray_pick(positions: np.ndarray, origin: Sequence[float], direction: Sequence[float], *,
-             cell_size: float) -> int | None:
-    """Row of the first voxel cube (edge ``cell_size``, centred on ``positions``) the ray enters.
+def client_request_path(server: Any, client_id: int) -> str:
+    """The path of the websocket request viser client ``client_id`` connected with (e.g. ``/s/<sid>``).
 
-    Candidates are the voxels whose centre lies within the cube's circumradius of the ray; the
-    exact ray / axis-aligned box (slab) test then picks the nearest entry. None when nothing is hit.
+    viser 1.1 keeps each live connection (a ``websockets`` ServerConnection, whose ``request``
+    is the opening handshake) in ``server._websock_server._live_connections``; nothing public
+    exposes it. Raises ``LookupError`` for a client that is not connected (any more) and
+    ``RuntimeError`` when viser's internals changed.
     """
-    o = np.asarray(origin, np.float64)
-    d = np.asarray(direction, np.float64)
-    nd = np.linalg.norm(d)
-    if not np.isfinite(nd) or nd == 0 or not np.all(np.isfinite(o)):
-        return None
-    d = d / nd
-    rel = positions - o
-    t = rel @ d
-    perp2 = np.einsum("ij,ij->i", rel, rel) - t * t
-    r = 0.5 * np.sqrt(3.0) * cell_size
-    cand = np.flatnonzero((t > -r) & (perp2 <= r * r))
-    if cand.size == 0:
-        return None
-    h = cell_size / 2.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        t1 = (positions[cand] - h - o) * inv
-        t2 = (positions[cand] + h - o) * inv
-    t1 = np.where(np.isnan(t1), -np.inf, t1)
-    t2 = np.where(np.isnan(t2), np.inf, t2)
-    t_in = np.minimum(t1, t2).max(axis=1)
-    t_out = np.maximum(t1, t2).min(axis=1)
-    hit = (t_in <= t_out) & (t_out > 0)
-    if not hit.any():
-        return None
-    k = np.flatnonzero(hit)
-    return int(cand[k[np.argmin(np.maximum(t_in[k], 0.0))]])
+    try:
+        live = server._websock_server._live_connections
+    except AttributeError:
+        raise RuntimeError(f"viser {viser.__version__}: ViserServer._websock_server._live_connections is gone; "
+                           f"update app.viewer.scene.client_request_path") from None
+    try:
+        conn = live[client_id]
+    except KeyError:
+        raise LookupError(f"viser client {client_id} is not connected") from None
+    path = getattr(getattr(conn, "request", None), "path", None)
+    if not isinstance(path, str):
+        raise RuntimeError(f"viser {viser.__version__}: a live connection has no request.path; "
+                           f"update app.viewer.scene.client_request_path")
+    return path
 
 
-@dataclass(frozen=True)
-class CameraPose:
-    """A camera as viser reports it: OpenCV convention (x right, y down, z forward)."""
-
-    position: tuple[float, float, float]
-    look_at: tuple[float, float, float]
-    up: tuple[float, float, float]
-    wxyz: tuple[float, float, float, float]
-    fov: float  # vertical field of view, radians
-    aspect: float  # width / height
-    width: int
-    height: int
-    timestamp: float = 0.0
-
-    def as_dict(self) -> dict:
-        return {"position": list(self.position), "look_at": list(self.look_at), "up": list(self.up),
-                "fov": self.fov, "aspect": self.aspect, "width": self.width, "height": self.height}
+def session_of_path(path: str) -> str | None:
+    """The session id in a viewer websocket path ``/s/<sid>`` (query string ignored), else None."""
+    m = _SESSION_PATH.match(path.partition("?")[0])
+    return m.group(1) if m else None
 
 
-def camera_looking_at(position: Sequence[float], look_at: Sequence[float], up: Sequence[float] = (0, 0, 1), *,
-                      fov: float = np.deg2rad(75.0), aspect: float = 1.0, width: int = 0, height: int = 0) -> CameraPose:
-    """A :class:`CameraPose` from position, look-at point and up vector (OpenCV axes, as viser's)."""
-    p = np.asarray(position, np.float64)
-    z = np.asarray(look_at, np.float64) - p
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, np.float64))
-    if np.linalg.norm(x) < 1e-9:  # looking along the up vector: pick any right direction
-        x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)  # world_from_camera
-    w = np.sqrt(max(1e-12, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    q = (w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w))
-    if w < 1e-3:  # numerically safer branch for 180-degree rotations
-        k = int(np.argmax(np.diag(R)))
-        i, j = (k + 1) % 3, (k + 2) % 3
-        s = np.sqrt(max(1e-12, 1 + R[k, k] - R[i, i] - R[j, j])) * 2
-        v = [0.0, 0.0, 0.0]
-        v[k] = s / 4
-        v[i] = (R[i, k] + R[k, i]) / s
-        v[j] = (R[j, k] + R[k, j]) / s
-        q = ((R[j, i] - R[i, j]) / s, *v)
-    return CameraPose(tuple(p), tuple(float(v) for v in look_at), tuple(float(v) for v in up),
-                      tuple(float(v) for v in q), float(fov), float(aspect), int(width), int(height), 0.0)
-
-
-def _rotation(wxyz: Sequence[float]) -> np.ndarray:
-    w, x, y, z = (float(v) for v in wxyz)
-    n = np.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def project(positions: np.ndarray, cam: CameraPose) -> tuple[np.ndarray, np.ndarray]:
-    """Screen coordinates (N, 2) in [0, 1] (OpenCV image convention) and depth (N,)."""
-    R = _rotation(cam.wxyz)  # world_from_camera
-    p = (positions - np.asarray(cam.position)) @ R  # camera coordinates
-    z = p[:, 2]
-    ty = np.tan(cam.fov / 2.0)
-    tx = ty * cam.aspect
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = 0.5 + 0.5 * (p[:, 0] / z) / tx
-        v = 0.5 + 0.5 * (p[:, 1] / z) / ty
-    return np.stack([u, v], axis=1), z
-
-
-def rect_select(positions: np.ndarray, cam: CameraPose, screen_min: Sequence[float],
-                screen_max: Sequence[float]) -> np.ndarray:
-    """Boolean (N,) mask of voxels in front of the camera whose centres project into the rectangle."""
-    uv, z = project(positions, cam)
-    lo = np.minimum(screen_min, screen_max)
-    hi = np.maximum(screen_min, screen_max)
-    return (z > 0) & (uv[:, 0] >= lo[0]) & (uv[:, 0] <= hi[0]) & (uv[:, 1] >= lo[1]) & (uv[:, 1] <= hi[1])
+def pose_of(cam: Any) -> CameraPose:
+    """A :class:`CameraPose` from a viser ``CameraHandle``."""
+    return CameraPose(tuple(float(v) for v in cam.position), tuple(float(v) for v in cam.look_at),
+                      tuple(float(v) for v in cam.up_direction), tuple(float(v) for v in cam.wxyz),
+                      float(cam.fov), float(cam.aspect), int(cam.image_width), int(cam.image_height),
+                      float(cam.update_timestamp))
 
 
 # ---------------------------------------------------------------------------------------------
-# viser scene
+# scenes
 
 @dataclass
 class MapCloud:
-    """Handle of one map's point cloud in the scene.
+    """Handle of one map's point cloud in a :class:`Scene`.
 
-    ``positions`` and ``colors`` cover every voxel of the map (N rows); the cloud shows the
-    voxels of ``rows`` (all of them unless a height cut hides some, e.g. the ceiling).
+    ``colors`` covers every voxel of the map (N rows); the cloud shows the voxels of ``rows``
+    (all of them unless a height cut hides some, e.g. the ceiling). Assigning ``colors``
+    recolours the cloud in every client showing the scene.
     """
 
     slot: int
     name: str
     latent_map: LatentMap
     offset: np.ndarray  # world translation of this map
-    _viewer: "Viewer"
-    _cloud: object
-    _label: object | None = None
-    _colors: np.ndarray | None = None
+    _scene: "Scene"
+    _geom: MapGeometry
+    _colors: np.ndarray
     _rows: np.ndarray | None = None
+    _points: np.ndarray | None = None  # shown voxel centres, map coordinates (shared array)
 
     @property
     def positions(self) -> np.ndarray:
-        """(N, 3) world positions of the voxel centres (map positions + offset)."""
-        return self._viewer._world_positions[self.slot]
+        """(N, 3) float64 world positions of every voxel centre (computed, not stored)."""
+        return self._geom.points.astype(np.float64) + self.offset
 
     @property
     def rows(self) -> np.ndarray:
         """Rows of the voxels the cloud shows (after the height cut)."""
         return self._rows if self._rows is not None else np.arange(self.latent_map.n)
+
+    def shown_positions(self) -> np.ndarray:
+        """(len(rows), 3) float64 world positions of the shown voxels."""
+        return self._points.astype(np.float64) + self.offset
 
     @property
     def colors(self) -> np.ndarray:
@@ -184,145 +135,59 @@ class MapCloud:
 
     @colors.setter
     def colors(self, value: np.ndarray) -> None:
-        value = np.ascontiguousarray(value, dtype=np.uint8)
-        if value.shape != (self.latent_map.n, 3):
-            raise ValueError(f"colours must be ({self.latent_map.n}, 3), got {value.shape}")
-        with self._viewer._lock:
-            self._colors = value
-            self._cloud.colors = value if self._rows is None else value[self._rows]  # type: ignore[attr-defined]
+        self._scene.set_colors(self.slot, value)
+
+    def _shown_colors(self) -> np.ndarray:
+        return self._colors if self._rows is None else self._colors[self._rows]
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        p = self.positions
-        return p.min(axis=0), p.max(axis=0)
+        return self._geom.lo + self.offset, self._geom.hi + self.offset
 
 
-def ceiling_cut(clouds: Sequence["MapCloud"]) -> float | None:
-    """World height just below the ceiling of the shown maps (from their GT labels), or None."""
-    cuts = []
-    for c in clouds:
-        m = c.latent_map
-        if m.labels is None:
-            continue
-        lab = m.label_set.find("ceiling")
-        if lab is None:
-            continue
-        z = c.positions[m.labels == lab, 2]
-        if z.size >= 50:
-            cuts.append(float(np.percentile(z, 5)) - 0.5 * m.cell_size)
-    return min(cuts) if cuts else None
+@dataclass
+class _Overlay:
+    kind: Literal["points", "label", "lines"]
+    args: dict = field(default_factory=dict)
 
 
-class Viewer:
-    """A loopback-only viser server showing voxel maps as point clouds.
+class Scene:
+    """What one audience sees: point clouds, map names, overlays and a camera, client-local.
 
-    Example::
-
-        viewer = Viewer()
-        (cloud,) = viewer.show([m])
-        cloud.colors = colour_match(mask)
-        viewer.set_camera("oblique")
+    ``audience()`` returns the viser clients showing the scene (a dashboard session's own tabs
+    and those of its followers). The scene remembers its content so that :meth:`attach` can
+    replay it to a client that joins later (a reload, a follower); :meth:`detach` removes that
+    client's nodes again.
     """
 
-    def __init__(self, *, host: str = "127.0.0.1", port: int = 0, gap: float = 1.0,
-                 point_scale: float = 1.0, verbose: bool = False) -> None:
-        import viser
-
-        self._server = viser.ViserServer(host=host, port=port, verbose=verbose)
-        self._lock = threading.RLock()
-        self._gap = float(gap)
+    def __init__(self, audience: Callable[[], Iterable[Any]] = lambda: (), *, geometry: GeometryCache | None = None,
+                 point_scale: float = 1.0, cameras: Callable[[Iterable[Any]], CameraPose | None] | None = None,
+                 gap: float = 1.0) -> None:
+        self._audience = audience
+        self._geometry = geometry or GeometryCache()
         self._point_scale = float(point_scale)
+        self._latest_camera = cameras or (lambda clients: None)
+        self._gap = float(gap)
+        self._lock = threading.RLock()
         self._clouds: list[MapCloud] = []
-        self._world_positions: list[np.ndarray] = []
-        self._overlays: dict[str, object] = {}
-        self._click_cbs: list[Callable[[int, tuple, tuple], None]] = []
-        self._rect_cbs: list[Callable[[int, tuple, tuple, CameraPose | None], None]] = []
-        self._camera_cbs: list[Callable[[int, CameraPose], None]] = []
-        self._cameras: dict[int, CameraPose] = {}
-        self._pending_pose: dict | None = None
+        self._labels: dict[str, dict] = {}
+        self._overlays: dict[str, _Overlay] = {}
         self._cut: float | None = None
-        self._stopped = False
-        srv = self._server
-        srv.gui.configure_theme(show_logo=False, show_share_button=False, dark_mode=False)
-        srv.gui.main_panel.minimize()
-        srv.scene.set_up_direction("+z")
-        srv.scene.world_axes.visible = False
+        self._camera: dict | None = None  # {"pose": {...}} or {"preset": name}
+        self._handles: dict[int, tuple[Any, dict[str, Any]]] = {}  # client id -> (client, node name -> handle)
+        self._closed = False
 
-        @srv.on_client_connect
-        def _(client) -> None:
-            @client.camera.on_update
-            def _(cam) -> None:
-                pose = self._pose_of(cam)
-                with self._lock:
-                    self._cameras[client.client_id] = pose
-                for cb in list(self._camera_cbs):
-                    cb(client.client_id, pose)
-
-            with self._lock:
-                pending = self._pending_pose
-            if pending is not None:
-                pose = pending["pose"]
-                if pending.get("preset"):
-                    cam = client.camera
-                    pose = self.preset_pose(pending["preset"], fov=float(cam.fov), aspect=float(cam.aspect))
-                self._apply_pose(client, **pose)
-
-        @srv.on_client_disconnect
-        def _(client) -> None:
-            with self._lock:
-                self._cameras.pop(client.client_id, None)
-
-        @srv.scene.on_click()
-        def _(event) -> None:
-            for cb in list(self._click_cbs):
-                cb(event.client_id, tuple(event.ray_origin), tuple(event.ray_direction))
-
-        @srv.scene.on_rect_select(modifier="shift")
-        def _(event) -> None:
-            with self._lock:
-                cam = self._cameras.get(event.client_id)
-            try:
-                cam = self._pose_of(event.client.camera)
-            except Exception:  # camera not reported yet
-                pass
-            for cb in list(self._rect_cbs):
-                cb(event.client_id, tuple(event.screen_min), tuple(event.screen_max), cam)
-
-    # -------------------------------------------------------------- properties
-    @property
-    def port(self) -> int:
-        """The port viser really bound (it moves on if the requested one is busy)."""
-        return int(self._server.get_port())
-
-    @property
-    def host(self) -> str:
-        return self._server.get_host()
-
+    # -------------------------------------------------------------- content
     @property
     def clouds(self) -> list[MapCloud]:
         with self._lock:
             return list(self._clouds)
 
     @property
-    def n_clients(self) -> int:
-        return len(self._server.get_clients())
+    def cut(self) -> float | None:
+        """World height above which voxels are hidden (None: everything shown)."""
+        return self._cut
 
-    # -------------------------------------------------------------- callbacks
-    def on_click(self, func: Callable[[int, tuple, tuple], None]) -> Callable:
-        """``func(client_id, ray_origin, ray_direction)`` on every plain click (thread pool)."""
-        self._click_cbs.append(func)
-        return func
-
-    def on_rect_select(self, func: Callable[[int, tuple, tuple, CameraPose | None], None]) -> Callable:
-        """``func(client_id, screen_min, screen_max, camera)`` on every shift-drag box."""
-        self._rect_cbs.append(func)
-        return func
-
-    def on_camera(self, func: Callable[[int, CameraPose], None]) -> Callable:
-        self._camera_cbs.append(func)
-        return func
-
-    # -------------------------------------------------------------- scene content
     def show(self, maps: Sequence[LatentMap], *, names: Sequence[str] | None = None,
              colors: Sequence[np.ndarray] | None = None, reset_camera: bool = True,
              cut: float | Literal["auto", "keep"] | None = "keep") -> list[MapCloud]:
@@ -332,164 +197,146 @@ class Viewer:
         labels, when there are any), ``"keep"`` keeps the current cut, None shows everything.
         """
         names = list(names) if names is not None else [m.name for m in maps]
-        srv = self._server
         with self._lock:
-            self.clear_overlays()
-            for c in self._clouds:
-                c._cloud.remove()  # type: ignore[attr-defined]
-                if c._label is not None:
-                    c._label.remove()  # type: ignore[attr-defined]
-            self._clouds, self._world_positions = [], []
-            x_next = None
+            self._overlays.clear()
+            self._labels.clear()
+            clouds: list[MapCloud] = []
+            x_next = 0.0
             ref_min = None
-            placed = []
             for slot, m in enumerate(maps):
-                p = m.positions
-                lo = p.min(axis=0)
+                g = self._geometry(m)
                 if slot == 0:
                     off = np.zeros(3)
-                    ref_min = lo
+                    ref_min = g.lo
                 else:
-                    off = np.array([x_next - lo[0], ref_min[1] - lo[1], ref_min[2] - lo[2]])
-                world = (p + off).astype(np.float64)
-                x_next = float(world[:, 0].max()) + self._gap + m.cell_size
+                    off = np.array([x_next - g.lo[0], ref_min[1] - g.lo[1], ref_min[2] - g.lo[2]])
+                x_next = float(g.hi[0] + off[0]) + self._gap + m.cell_size
                 col = colors[slot] if colors is not None else np.full((m.n, 3), 200, np.uint8)
-                placed.append((m, off, world, np.ascontiguousarray(col, np.uint8)))
-                self._world_positions.append(world)
+                clouds.append(MapCloud(slot, names[slot], m, off, self, g, self._check_colors(m, col)))
+            self._clouds = clouds
             if cut == "auto":
-                probe = [MapCloud(k, names[k], m, off, self, None, None, col) for k, (m, off, _, col) in
-                         enumerate(placed)]
-                self._cut = ceiling_cut(probe)
+                self._cut = ceiling_cut(clouds)
             elif cut != "keep":
                 self._cut = None if cut is None else float(cut)
-            for slot, (m, off, world, col) in enumerate(placed):
-                rows = None if self._cut is None else np.flatnonzero(world[:, 2] <= self._cut)
-                cloud = self._add_cloud(slot, m, world, col, rows)
-                label = None
-                if len(maps) > 1:
-                    top = world.max(axis=0)
-                    z_top = min(float(top[2]), self._cut) if self._cut is not None else float(top[2])
-                    label = srv.scene.add_label(f"/labels/m{slot}", names[slot],
-                                                position=(float(world[:, 0].mean()), float(top[1]) + 0.3, z_top + 0.3),
-                                                anchor="bottom-center")
-                self._clouds.append(MapCloud(slot, names[slot], m, off, self, cloud, label, col, rows))
-            clouds = list(self._clouds)
-        if reset_camera:
-            self.set_camera("oblique")
-        return clouds
+            self._apply_cut()
+            self._place_labels()
+            if reset_camera:
+                self._camera = {"preset": "oblique"}
+            self._send_all(_ALL if reset_camera else _SHAPE)
+            return list(clouds)
 
-    def z_range(self) -> tuple[float, float] | None:
-        b = self.bounds()
-        return None if b is None else (float(b[0][2]), float(b[1][2]))
+    def _check_colors(self, m: LatentMap, value: np.ndarray) -> np.ndarray:
+        value = np.ascontiguousarray(value, dtype=np.uint8)
+        if value.shape != (m.n, 3):
+            raise ValueError(f"colours must be ({m.n}, 3), got {value.shape}")
+        return value
 
-    def _add_cloud(self, slot: int, m: LatentMap, world: np.ndarray, colors: np.ndarray, rows: np.ndarray | None):
-        pts = world if rows is None else world[rows]
-        col = colors if rows is None else colors[rows]
-        if len(pts) == 0:  # viser needs at least one point; park it out of sight
-            pts, col = world[:1] * 0 - 1e6, colors[:1]
-        return self._server.scene.add_point_cloud(
-            f"/maps/m{slot}", np.ascontiguousarray(pts, np.float32), np.ascontiguousarray(col, np.uint8),
-            point_size=m.cell_size * self._point_scale, point_shape="square", precision="float32",
-            point_shading="flat")
+    def _apply_cut(self) -> None:
+        for c in self._clouds:
+            z = None if self._cut is None else self._cut - float(c.offset[2])
+            c._rows, c._points = c._geom.below(z)
 
-    @property
-    def cut(self) -> float | None:
-        """World height above which voxels are hidden (None: everything shown)."""
-        return self._cut
+    def _place_labels(self) -> None:
+        self._labels.clear()
+        if len(self._clouds) < 2:
+            return
+        for c in self._clouds:
+            lo, hi = c.bounds
+            z_top = min(float(hi[2]), self._cut) if self._cut is not None else float(hi[2])
+            self._labels[f"/labels/m{c.slot}"] = {"text": c.name, "position": (
+                float((lo[0] + hi[0]) / 2), float(hi[1]) + 0.3, z_top + 0.3)}
 
     def set_cut(self, z: float | None) -> float | None:
         """Hide the voxels above world height ``z`` (e.g. the ceiling); None shows everything."""
         with self._lock:
             self._cut = None if z is None else float(z)
-            for c in self._clouds:
-                world = self._world_positions[c.slot]
-                rows = None if self._cut is None else np.flatnonzero(world[:, 2] <= self._cut)
-                c._rows = rows
-                c._cloud = self._add_cloud(c.slot, c.latent_map, world, c._colors, rows)
-        self._server.flush()
-        return self._cut
+            self._overlays.clear()
+            self._apply_cut()
+            self._place_labels()
+            self._send_all(_SHAPE)
+            return self._cut
+
+    def auto_cut(self) -> float | None:
+        """The cut that hides the ceiling of the shown maps (None without ceiling labels)."""
+        return ceiling_cut(self.clouds)
 
     def set_colors(self, slot: int, colors: np.ndarray) -> None:
+        """Recolour the cloud of ``slot`` in every client showing the scene."""
         with self._lock:
             cloud = self._clouds[slot]
-        cloud.colors = colors
+            cloud._colors = self._check_colors(cloud.latent_map, colors)
+            shown = cloud._shown_colors()
+            for _, handles in self._handles.values():
+                h = handles.get(f"/maps/m{slot}")
+                if h is not None:
+                    h.colors = shown if len(shown) else shown[:1]
 
     def flush(self) -> None:
-        self._server.flush()
+        for client in self._clients():
+            client.flush()
 
+    def z_range(self) -> tuple[float, float] | None:
+        b = self.bounds()
+        return None if b is None else (float(b[0][2]), float(b[1][2]))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        with self._lock:
+            if not self._clouds:
+                return None
+            lo = np.min([c.bounds[0] for c in self._clouds], axis=0)
+            hi = np.max([c.bounds[1] for c in self._clouds], axis=0)
+        return lo, hi
+
+    # -------------------------------------------------------------- overlays
     def highlight(self, key: str, slot: int, rows: np.ndarray, *, color: Sequence[int] = HIGHLIGHT,
                   text: str | None = None, scale: float = 1.25) -> None:
         """Draw the given voxels of one map again, slightly larger, in a highlight colour."""
         with self._lock:
-            self.remove_overlay(key)
+            self._drop_overlay(key)
             if slot >= len(self._clouds) or len(rows) == 0:
+                self._send_all(_OVERLAYS)
                 return
             c = self._clouds[slot]
-            rows = np.asarray(rows)
+            pts = c._geom.points[np.asarray(rows)].astype(np.float64) + c.offset
             if self._cut is not None:
-                rows = rows[self._world_positions[slot][rows, 2] <= self._cut]
-                if len(rows) == 0:
-                    return
-            pts = self._world_positions[slot][rows]
-            h = self._server.scene.add_point_cloud(
-                f"/overlay/{key}", pts.astype(np.float32), np.asarray(color, np.uint8),
-                point_size=c.latent_map.cell_size * self._point_scale * scale, point_shape="square",
-                precision="float32", point_shading="flat")
-            self._overlays[key] = h
-            if text:
-                top = pts.max(axis=0)
-                self._overlays[key + ":label"] = self._server.scene.add_label(
-                    f"/overlay/{key}_label", text, position=(float(pts[:, 0].mean()), float(pts[:, 1].mean()),
-                                                             float(top[2]) + 0.15), anchor="bottom-center")
+                pts = pts[pts[:, 2] <= self._cut]
+            if len(pts):
+                self._overlays[key] = _Overlay("points", {
+                    "points": pts.astype(np.float32), "colors": np.asarray(color, np.uint8),
+                    "point_size": c.latent_map.cell_size * self._point_scale * scale})
+                if text:
+                    self._overlays[key + ":label"] = _Overlay("label", {
+                        "text": text, "position": (float(pts[:, 0].mean()), float(pts[:, 1].mean()),
+                                                   float(pts[:, 2].max()) + 0.15)})
+            self._send_all(_OVERLAYS)
 
     def show_boxes(self, key: str, boxes: Sequence[tuple[np.ndarray, np.ndarray]], *,
                    color: Sequence[int] = SELECTION, thickness: float = 3.0) -> None:
         """Draw axis-aligned wireframe boxes (min corner, max corner) in world coordinates."""
         with self._lock:
-            self.remove_overlay(key)
-            if not boxes:
-                return
-            segs = []
-            for lo, hi in boxes:
-                c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-                for a in range(8):
-                    for b in range(a + 1, 8):
-                        if bin(a ^ b).count("1") == 1:
-                            segs.append([c[a], c[b]])
-            self._overlays[key] = self._server.scene.add_line_segments(
-                f"/overlay/{key}", np.asarray(segs, np.float32), colors=np.asarray(color, np.uint8),
-                thickness=thickness, thickness_units="screen")
+            self._drop_overlay(key)
+            if boxes:
+                self._overlays[key] = _Overlay("lines", {"points": box_segments(boxes),
+                                                         "colors": np.asarray(color, np.uint8),
+                                                         "thickness": float(thickness)})
+            self._send_all(_OVERLAYS)
 
     def remove_overlay(self, key: str) -> None:
         with self._lock:
-            for k in (key, key + ":label"):
-                h = self._overlays.pop(k, None)
-                if h is not None:
-                    h.remove()  # type: ignore[attr-defined]
+            self._drop_overlay(key)
+            self._send_all(_OVERLAYS)
 
     def clear_overlays(self) -> None:
         with self._lock:
-            for k in list(self._overlays):
-                self._overlays.pop(k).remove()  # type: ignore[attr-defined]
+            self._overlays.clear()
+            self._send_all(_OVERLAYS)
+
+    def _drop_overlay(self, key: str) -> None:
+        self._overlays.pop(key, None)
+        self._overlays.pop(key + ":label", None)
 
     # -------------------------------------------------------------- camera
-    @staticmethod
-    def _pose_of(cam) -> CameraPose:
-        return CameraPose(tuple(float(v) for v in cam.position), tuple(float(v) for v in cam.look_at),
-                          tuple(float(v) for v in cam.up_direction), tuple(float(v) for v in cam.wxyz),
-                          float(cam.fov), float(cam.aspect), int(cam.image_width), int(cam.image_height),
-                          float(cam.update_timestamp))
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
-        with self._lock:
-            if not self._world_positions:
-                return None
-            lo = np.min([p.min(axis=0) for p in self._world_positions], axis=0)
-            hi = np.max([p.max(axis=0) for p in self._world_positions], axis=0)
-        return lo, hi
-
-    def preset_pose(self, preset: Literal["top", "oblique", "reset"] = "oblique", *,
-                    fov: float = np.deg2rad(75.0), aspect: float = 1.6) -> dict:
+    def preset_pose(self, preset: Preset = "oblique", *, fov: float = np.deg2rad(75.0), aspect: float = 1.6) -> dict:
         """Position, look-at and up vector of a camera preset framing every shown map.
 
         ``fov`` is the vertical field of view (radians) and ``aspect`` width / height of the browser's view.
@@ -505,80 +352,372 @@ class Viewer:
         if preset == "top":
             dist = 1.06 * max(ext[0] / 2.0 / th, ext[1] / 2.0 / tv) + ext[2] / 2.0
             pos = c + np.array([0.0, -1e-3 * dist, dist])
-            return {"position": tuple(pos), "look_at": tuple(c), "up": (0.0, 0.0, 1.0)}
-        direction = np.array([-0.25, -0.8, 0.85])
-        direction /= np.linalg.norm(direction)
-        radius = float(np.linalg.norm(ext)) / 2.0
-        dist = 1.0 * radius / np.sin(min(np.arctan(tv), np.arctan(th)))
-        pos = c + direction * dist
-        return {"position": tuple(pos), "look_at": tuple(c), "up": (0.0, 0.0, 1.0)}
+        else:
+            direction = np.array([-0.25, -0.8, 0.85])
+            direction /= np.linalg.norm(direction)
+            radius = float(np.linalg.norm(ext)) / 2.0
+            pos = c + direction * radius / np.sin(min(np.arctan(tv), np.arctan(th)))
+        return {"position": tuple(float(v) for v in pos), "look_at": tuple(float(v) for v in c),
+                "up": (0.0, 0.0, 1.0)}
 
-    def set_camera(self, preset: Literal["top", "oblique", "reset"] | None = "oblique", *,
-                   position: Sequence[float] | None = None, look_at: Sequence[float] | None = None,
-                   up: Sequence[float] | None = None) -> dict:
-        """Move every connected camera (and the initial camera of new clients) to a preset or pose."""
+    def set_camera(self, preset: Preset | None = "oblique", *, position: Sequence[float] | None = None,
+                   look_at: Sequence[float] | None = None, up: Sequence[float] | None = None) -> dict:
+        """Move the camera of every client showing the scene (and of clients joining later)."""
         if position is not None and look_at is not None:
             pose = {"position": tuple(float(v) for v in position), "look_at": tuple(float(v) for v in look_at),
                     "up": tuple(float(v) for v in (up if up is not None else (0, 0, 1)))}
+            spec = {"pose": pose}
         else:
-            latest = self.latest_camera()
-            if latest is not None:
-                pose = self.preset_pose(preset or "oblique", fov=latest[1].fov, aspect=latest[1].aspect)
-            else:
-                pose = self.preset_pose(preset or "oblique")
+            latest = self._latest_camera(self._clients())
+            pose = self.preset_pose(preset or "oblique", **({"fov": latest.fov, "aspect": latest.aspect}
+                                                            if latest is not None else {}))
+            spec = {"preset": preset or "oblique"}
         with self._lock:
-            self._pending_pose = {"pose": pose, "preset": None if position is not None and look_at is not None
-                                  else (preset or "oblique")}
-        ic = self._server.initial_camera
-        ic.position = pose["position"]
-        ic.look_at = pose["look_at"]
-        ic.up = pose["up"]
-        for client in self._server.get_clients().values():
-            self._apply_pose(client, **pose)
-        self._server.flush()
+            self._camera = spec
+        for client in self._clients():
+            self._apply_camera(client, spec)
+            client.flush()
         return {k: list(v) for k, v in pose.items()}
 
-    @staticmethod
-    def _apply_pose(client, *, position, look_at, up) -> None:
+    def mirror_camera(self, pose: dict, clients: Iterable[Any]) -> None:
+        """Move ``clients`` to ``pose`` (``position``, ``look_at``, ``up``: a presenter's camera shown to its
+        followers); clients joining later start there too."""
+        spec = {"pose": {k: tuple(float(v) for v in (pose.get(k) or (0, 0, 1))) for k in ("position", "look_at", "up")}}
+        with self._lock:
+            self._camera = spec
+        for client in clients:
+            self._apply_camera(client, spec)
+            client.flush()
+
+    def _apply_camera(self, client: Any, spec: dict | None) -> None:
+        if spec is None:
+            return
+        if "preset" in spec:
+            try:
+                cam = client.camera
+                pose = self.preset_pose(spec["preset"], fov=float(cam.fov), aspect=float(cam.aspect))
+            except Exception:  # noqa: BLE001 - camera not reported yet
+                pose = self.preset_pose(spec["preset"])
+        else:
+            pose = spec["pose"]
         try:
             with client.atomic():
-                client.camera.up_direction = up
-                client.camera.position = position
-                client.camera.look_at = look_at
-        except (AssertionError, ValueError):  # camera not reported yet / degenerate pose
+                client.camera.up_direction = pose["up"]
+                client.camera.position = pose["position"]
+                client.camera.look_at = pose["look_at"]
+        except (AssertionError, ValueError, RuntimeError):  # camera not reported yet / degenerate / gone
             pass
 
-    def cameras(self) -> dict[int, CameraPose]:
+    # -------------------------------------------------------------- clients
+    def _clients(self) -> list[Any]:
+        return [] if self._closed else list(self._audience())
+
+    def attach(self, client: Any, *, camera: bool = True) -> None:
+        """Show the whole scene to ``client`` (it joined the audience)."""
         with self._lock:
-            return dict(self._cameras)
+            if self._closed:
+                return
+            self._send(client, _ALL if camera else _SHAPE)
+        client.flush()
 
-    def latest_camera(self) -> tuple[int, CameraPose] | None:
-        cams = self.cameras()
-        if not cams:
-            return None
-        cid = max(cams, key=lambda k: cams[k].timestamp)
-        return cid, cams[cid]
+    def detach(self, client: Any) -> None:
+        """Remove this scene's nodes from ``client`` (it left the audience but stays connected)."""
+        with self._lock:
+            _, handles = self._handles.pop(client.client_id, (None, {}))
+        for h in handles.values():
+            try:
+                h.remove()
+            except Exception:  # noqa: BLE001 - the client is gone already
+                pass
+        try:
+            client.flush()
+        except Exception:  # noqa: BLE001
+            pass
 
-    def wait_for_client(self, timeout: float = 10.0) -> bool:
+    def forget(self, client_id: int) -> None:
+        """A client disconnected: drop its handles (viser removed its nodes with it)."""
+        with self._lock:
+            self._handles.pop(client_id, None)
+
+    @property
+    def n_clients(self) -> int:
+        """Clients that have this scene's nodes."""
+        with self._lock:
+            return len(self._handles)
+
+    def close(self) -> None:
+        """Remove every node of the scene from every client that has them; the scene stays empty."""
+        with self._lock:
+            self._closed = True
+            self._clouds, self._overlays, self._labels = [], {}, {}
+            clients = [c for c, _ in self._handles.values()]
+        for client in clients:
+            self.detach(client)
+
+    def _send_all(self, parts: frozenset) -> None:
+        """Bring every client of the audience to the scene's state (caller holds the lock)."""
+        for client in self._clients():
+            self._send(client, parts)
+            client.flush()
+
+    def _send(self, client: Any, parts: frozenset) -> None:
+        """Make ``client``'s nodes of the given parts equal the scene's (caller holds the lock).
+
+        parts: ``clouds`` (the heavy part: every shown point), ``labels`` (map names),
+        ``overlays`` (pick highlight, selection boxes), ``camera``.
+        """
+        want: dict[str, Callable[[], Any]] = {}
+        if "clouds" in parts:
+            for c in self._clouds:
+                want[f"/maps/m{c.slot}"] = (lambda c=c: self._add_cloud(client, c))
+        if "labels" in parts:
+            for name, spec in self._labels.items():
+                want[name] = (lambda name=name, spec=spec: client.scene.add_label(
+                    name, spec["text"], position=spec["position"], anchor="bottom-center"))
+        if "overlays" in parts:
+            for key, ov in self._overlays.items():
+                name = "/overlay/" + key.replace(":", "_")
+                want[name] = (lambda name=name, ov=ov: self._add_overlay(client, name, ov))
+        prefixes = tuple(p for part, p in (("clouds", "/maps/"), ("labels", "/labels/"), ("overlays", "/overlay/"))
+                         if part in parts)
+        handles = self._handles.setdefault(client.client_id, (client, {}))[1]
+        try:
+            for name in [n for n in handles if n.startswith(prefixes) and n not in want]:
+                handles.pop(name).remove()
+            for name, add in want.items():
+                handles[name] = add()  # same name: viser replaces the node
+            if "camera" in parts:
+                self._apply_camera(client, self._camera)
+        except Exception as e:  # noqa: BLE001 - a client that disconnects mid-way must not break the others
+            log.warning("viewer client %s: could not update its scene (%s: %s)", client.client_id,
+                        e.__class__.__name__, e)
+            self._handles.pop(client.client_id, None)
+
+    def _add_cloud(self, client: Any, c: MapCloud) -> Any:
+        pts, col = c._points, c._shown_colors()
+        if len(pts) == 0:  # viser needs at least one point; park it out of sight
+            pts, col = np.full((1, 3), -1e6, np.float32), c._colors[:1]
+        return client.scene.add_point_cloud(
+            f"/maps/m{c.slot}", pts, col, position=tuple(float(v) for v in c.offset),
+            point_size=c.latent_map.cell_size * self._point_scale, point_shape="square", precision="float32",
+            point_shading="flat")
+
+    def _add_overlay(self, client: Any, name: str, ov: _Overlay) -> Any:
+        a = ov.args
+        if ov.kind == "points":
+            return client.scene.add_point_cloud(name, a["points"], a["colors"], point_size=a["point_size"],
+                                                point_shape="square", precision="float32", point_shading="flat")
+        if ov.kind == "label":
+            return client.scene.add_label(name, a["text"], position=a["position"], anchor="bottom-center")
+        return client.scene.add_line_segments(name, a["points"], colors=a["colors"], thickness=a["thickness"],
+                                              thickness_units="screen")
+
+
+def ceiling_cut(clouds: Sequence[MapCloud]) -> float | None:
+    """World height just below the ceiling of the shown maps (from their GT labels), or None."""
+    cuts = [c._geom.ceiling_z + float(c.offset[2]) for c in clouds if c._geom.ceiling_z is not None]
+    return min(cuts) if cuts else None
+
+
+# ---------------------------------------------------------------------------------------------
+# the server
+
+class Viewer:
+    """A loopback-only viser server; each client belongs to the session in its websocket path.
+
+    Example (one scene shown to every client)::
+
+        viewer = Viewer()
+        scene = viewer.scene()
+        (cloud,) = scene.show([m])
+        cloud.colors = colour_match(mask)
+        scene.set_camera("top")
+
+    Callbacks (``on_connect``, ``on_click``, ...) get the client's session id (None for a client
+    opened without one, e.g. at the plain ``/viewer/``) and run on worker threads.
+    """
+
+    def __init__(self, *, host: str = "127.0.0.1", port: int = 0, point_scale: float = 1.0,
+                 geometry: GeometryCache | None = None, verbose: bool = False) -> None:
+        self._server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        self.point_scale = float(point_scale)
+        self.geometry = geometry or GeometryCache()
+        self._lock = threading.Lock()
+        self._clients: dict[int, tuple[str | None, Any]] = {}
+        self._cameras: dict[int, CameraPose] = {}
+        self._broadcast: list[Scene] = []
+        self._connect_cbs: list[Callable[[str | None, Any], None]] = []
+        self._disconnect_cbs: list[Callable[[str | None, Any], None]] = []
+        self._click_cbs: list[Callable[[str | None, int, tuple, tuple], None]] = []
+        self._rect_cbs: list[Callable[[str | None, int, tuple, tuple, CameraPose | None], None]] = []
+        self._camera_cbs: list[Callable[[str | None, int, CameraPose], None]] = []
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lsm-viewer")
+        self._stopped = False
+        srv = self._server
+        srv.gui.configure_theme(show_logo=False, show_share_button=False, dark_mode=False)
+        srv.gui.main_panel.minimize()
+        srv.scene.set_up_direction("+z")
+        srv.scene.world_axes.visible = False
+
+        @srv.on_client_connect
+        async def _(client) -> None:  # on viser's event loop, while the handshake's connection is live
+            try:
+                sid = session_of_path(client_request_path(srv, client.client_id))
+            except LookupError:
+                return
+            with self._lock:
+                self._clients[client.client_id] = (sid, client)
+            self._pool.submit(self._connected, sid, client)
+
+        @srv.on_client_disconnect
+        def _(client) -> None:
+            with self._lock:
+                sid, _ = self._clients.pop(client.client_id, (None, None))
+                self._cameras.pop(client.client_id, None)
+                scenes = list(self._broadcast)
+            for s in scenes:
+                s.forget(client.client_id)
+            for cb in list(self._disconnect_cbs):
+                _guard(cb, sid, client)
+
+        @srv.scene.on_click()
+        def _(event) -> None:
+            sid = self.client_session(event.client_id)
+            for cb in list(self._click_cbs):
+                _guard(cb, sid, event.client_id, tuple(event.ray_origin), tuple(event.ray_direction))
+
+        @srv.scene.on_rect_select(modifier="shift")
+        def _(event) -> None:
+            sid = self.client_session(event.client_id)
+            with self._lock:
+                cam = self._cameras.get(event.client_id)
+            try:
+                cam = pose_of(event.client.camera)
+            except Exception:  # noqa: BLE001 - camera not reported yet
+                pass
+            for cb in list(self._rect_cbs):
+                _guard(cb, sid, event.client_id, tuple(event.screen_min), tuple(event.screen_max), cam)
+
+    def _connected(self, sid: str | None, client: Any) -> None:
+        @client.camera.on_update
+        def _(cam) -> None:
+            pose = pose_of(cam)
+            with self._lock:
+                self._cameras[client.client_id] = pose
+            for cb in list(self._camera_cbs):
+                _guard(cb, sid, client.client_id, pose)
+
+        try:
+            pose = pose_of(client.camera)
+            with self._lock:
+                self._cameras[client.client_id] = pose
+        except Exception:  # noqa: BLE001
+            pass
+        with self._lock:
+            scenes = list(self._broadcast)
+        for s in scenes:
+            s.attach(client)
+        for cb in list(self._connect_cbs):
+            _guard(cb, sid, client)
+
+    # -------------------------------------------------------------- properties
+    @property
+    def port(self) -> int:
+        """The port viser really bound (it moves on if the requested one is busy)."""
+        return int(self._server.get_port())
+
+    @property
+    def host(self) -> str:
+        return self._server.get_host()
+
+    @property
+    def n_clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    def client_session(self, client_id: int) -> str | None:
+        """The session a connected client belongs to (None: opened without a session)."""
+        with self._lock:
+            return self._clients.get(client_id, (None, None))[0]
+
+    def clients_of(self, session_id: str) -> list[Any]:
+        """The connected clients of one session (a reload or a second tab adds one)."""
+        with self._lock:
+            return [c for sid, c in self._clients.values() if sid == session_id]
+
+    def all_clients(self) -> list[Any]:
+        with self._lock:
+            return [c for _, c in self._clients.values()]
+
+    # -------------------------------------------------------------- scenes
+    def scene(self, audience: Callable[[], Iterable[Any]] | None = None, *, gap: float = 1.0) -> Scene:
+        """A new :class:`Scene`; without ``audience`` it is shown to every client, present and future."""
+        s = Scene(audience or self.all_clients, geometry=self.geometry, point_scale=self.point_scale,
+                  cameras=self.latest_camera, gap=gap)
+        if audience is None:
+            with self._lock:
+                self._broadcast.append(s)
+        return s
+
+    # -------------------------------------------------------------- callbacks
+    def on_connect(self, func: Callable[[str | None, Any], None]) -> Callable:
+        """``func(session_id, client)`` when a client has connected and reported its camera."""
+        self._connect_cbs.append(func)
+        return func
+
+    def on_disconnect(self, func: Callable[[str | None, Any], None]) -> Callable:
+        self._disconnect_cbs.append(func)
+        return func
+
+    def on_click(self, func: Callable[[str | None, int, tuple, tuple], None]) -> Callable:
+        """``func(session_id, client_id, ray_origin, ray_direction)`` on every plain click."""
+        self._click_cbs.append(func)
+        return func
+
+    def on_rect_select(self, func: Callable[[str | None, int, tuple, tuple, CameraPose | None], None]) -> Callable:
+        """``func(session_id, client_id, screen_min, screen_max, camera)`` on every shift-drag box."""
+        self._rect_cbs.append(func)
+        return func
+
+    def on_camera(self, func: Callable[[str | None, int, CameraPose], None]) -> Callable:
+        """``func(session_id, client_id, pose)`` on every camera update of a client."""
+        self._camera_cbs.append(func)
+        return func
+
+    # -------------------------------------------------------------- cameras and renders
+    def camera_of(self, client_id: int) -> CameraPose | None:
+        with self._lock:
+            return self._cameras.get(client_id)
+
+    def latest_camera(self, clients: Iterable[Any] | None = None) -> CameraPose | None:
+        """The most recently updated camera among ``clients`` (default: every client)."""
+        with self._lock:
+            ids = list(self._cameras) if clients is None else [c.client_id for c in clients]
+            cams = [self._cameras[i] for i in ids if i in self._cameras]
+        return max(cams, key=lambda p: p.timestamp) if cams else None
+
+    def latest_client(self, clients: Iterable[Any]) -> Any | None:
+        """The client among ``clients`` whose camera moved last (the one a user looks at)."""
+        with self._lock:
+            ranked = [(self._cameras[c.client_id].timestamp, k, c) for k, c in enumerate(clients)
+                      if c.client_id in self._cameras]
+        return max(ranked, key=lambda t: t[:2])[2] if ranked else None
+
+    def wait_for_client(self, session_id: str | None = None, timeout: float = 10.0) -> bool:
         t0 = time.time()
         while time.time() - t0 < timeout:
-            if self.cameras():
+            cs = self.all_clients() if session_id is None else self.clients_of(session_id)
+            if any(self.camera_of(c.client_id) is not None for c in cs):
                 return True
             time.sleep(0.05)
         return False
 
-    def render(self, *, width: int | None = None, height: int | None = None,
+    def render(self, client: Any, *, width: int | None = None, height: int | None = None,
                timeout: float = 20.0) -> np.ndarray:
-        """Ask the most recently active browser to render its current camera: (H, W, 4) uint8 RGBA."""
-        latest = self.latest_camera()
-        if latest is None:
-            raise RuntimeError("no browser is showing the 3D view; open the dashboard first")
-        cid, cam = latest
-        client = self._server.get_clients().get(cid)
-        if client is None:
-            raise RuntimeError("the browser showing the 3D view has disconnected")
-        w = int(width or cam.width or 800)
-        h = int(height or cam.height or 600)
+        """Ask a browser client to render its current camera: (H, W, 4) uint8 RGBA."""
+        cam = self.camera_of(client.client_id)
+        w = int(width or (cam.width if cam else 0) or 800)
+        h = int(height or (cam.height if cam else 0) or 600)
         img = client.get_render(h, w, transport_format="png", timeout=timeout)
         if img.ndim == 3 and img.shape[2] == 3:
             img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
@@ -588,4 +727,13 @@ class Viewer:
         if self._stopped:
             return
         self._stopped = True
+        self._pool.shutdown(wait=False, cancel_futures=True)
         self._server.stop()
+
+
+def _guard(cb: Callable, *args) -> None:
+    """Run a viewer callback; an error is logged, never allowed to take the viewer down."""
+    try:
+        cb(*args)
+    except Exception:  # noqa: BLE001
+        log.exception("viewer callback %s failed", getattr(cb, "__name__", cb))

@@ -1,35 +1,45 @@
-"""Maps: list, details, the label set, and what the viewer shows."""
+"""Maps, labels and the query schema: what every tab shares."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from typing import Annotated
+
+from fastapi import APIRouter, Header
 
 from backend.labels import template_sets
-from backend.query import MODES
+from backend.query import mode_names, query_schema
 
-from . import models as M
-from .deps import get_state
+from app.services.maps import labels_payload
+from app.services.session import CUT_MODES, check_session_id
+from app.viewer.colours import COLOUR_MODES
+
+import app.server.models as M
+from ..deps import ServicesDep
 
 router = APIRouter(prefix="/api", tags=["maps"])
 
 
-@router.get("/status", response_model=M.StatusResponse, summary="Encoders, loaded maps, viewer clients")
-def status(state=Depends(get_state)):
-    s = state.status()
-    s["viewer_port"] = state.viewer.port if state.viewer else None
-    return s
+@router.get("/status", response_model=M.StatusResponse, summary="Encoders, loaded maps, viewer clients, sessions")
+def status(services: ServicesDep):
+    return services.status()
 
 
-@router.get("/maps", response_model=M.MapsResponse, summary="Every map the server was started with")
-def list_maps(state=Depends(get_state)):
-    return {"maps": [i.as_dict() for i in state.infos.values()], "main_id": state.main_id,
-            "compare_id": state.compare_id, "errors": state.load_errors}
+@router.get("/maps", response_model=M.MapsResponse,
+            summary="Every map the server was started with (main_id / compare_id: the tab's, with its header)")
+def list_maps(services: ServicesDep, x_lsm_session: Annotated[str | None, Header()] = None):
+    cat = services.catalogue
+    main_id, compare_id = cat.first_id, None
+    s = services.sessions.peek(check_session_id(x_lsm_session)) if x_lsm_session else None
+    if s is not None:
+        main_id, compare_id = s.main_id, s.compare_id
+    return {"maps": [i.as_dict() for i in cat.infos.values()], "main_id": main_id, "compare_id": compare_id,
+            "errors": list(cat.load_errors)}
 
 
 @router.get("/maps/{map_id}", response_model=M.MapDetail, summary="One map: metadata, label counts, bounds")
-def map_detail(map_id: str, state=Depends(get_state)):
-    info = state.info(map_id)
-    m = state.get_map(map_id)
+def map_detail(map_id: str, services: ServicesDep):
+    info = services.catalogue.info(map_id)
+    m = services.catalogue.get(map_id)
     p = m.positions
     return {**info.as_dict(), "loaded": True, "labels": m.label_counts(),
             "bounds": {"min": p.min(axis=0).tolist(), "max": p.max(axis=0).tolist()},
@@ -37,30 +47,12 @@ def map_detail(map_id: str, state=Depends(get_state)):
 
 
 @router.get("/labels", response_model=M.LabelsResponse, summary="The label set (names, colours), template sets, modes")
-def labels(state=Depends(get_state)):
-    from app.state import labels_payload
-
-    first = next(iter(state.infos.values()))
-    return {**labels_payload(first.label_set), "templates": list(template_sets()), "modes": list(MODES)}
+def labels(services: ServicesDep):
+    first = services.catalogue.infos[services.catalogue.first_id]
+    return {**labels_payload(first.header.label_set), "templates": list(template_sets()), "modes": list(mode_names())}
 
 
-@router.post("/view", summary="Show a map (and optionally a second one beside it); re-runs the current query")
-def set_view(req: M.ViewRequest, state=Depends(get_state)) -> dict:
-    out = state.show(req.main_id, req.compare_id)
-    return {"main_id": out["main_id"], "compare_id": out["compare_id"], "query": out.get("query"),
-            "legend": out.get("legend") or state.legend(), "cut": out.get("cut")}
-
-
-@router.post("/view/cut", response_model=M.CutState,
-             summary="Height cut of the 3D view: hide the ceiling (auto), show everything (none), or cut at z")
-def set_cut(req: M.CutRequest, state=Depends(get_state)):
-    return state.set_cut(req.mode, req.z)
-
-
-@router.get("/view/cut", response_model=M.CutState, summary="The current height cut")
-def get_cut(state=Depends(get_state)):
-    from backend.errors import LSMError
-
-    if state.viewer is None:
-        raise LSMError("no viewer is running", status=409)
-    return state.cut_state()
+@router.get("/schema", response_model=M.SchemaResponse,
+            summary="The query schema (modes, options, ground truth), colour modes and height-cut modes")
+def schema():
+    return {"query": query_schema(), "colour_modes": list(COLOUR_MODES), "cut_modes": list(CUT_MODES)}

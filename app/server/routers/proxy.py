@@ -1,9 +1,12 @@
 """Reverse proxy for the viser viewer under ``/viewer/``: one origin serves page, API and 3D view.
 
 viser listens on 127.0.0.1 only. Its client (a single self-contained index.html) derives its
-websocket URL from its own location, so the page at ``/viewer/`` connects to ``ws://<host>/viewer``;
-that socket is bridged here to viser's (``websockets`` client upstream, FastAPI WebSocket towards
-the browser), keeping viser's versioned sub-protocol. HTTP requests are forwarded with httpx.
+websocket URL from its own location without the query string: a tab loads it at
+``/viewer/s/<sid>/?hideViserLogo`` and then connects ``ws://<host>/viewer/s/<sid>``. That socket is
+bridged here to viser's at ``/s/<sid>`` (``websockets`` client upstream, FastAPI WebSocket towards
+the browser, viser's versioned sub-protocol kept), and the viewer reads the session back from
+that path (``app.viewer.scene.client_request_path``). The plain ``/viewer/`` still works: a client
+without a session, which is shown nothing. HTTP requests are forwarded with httpx.
 """
 
 from __future__ import annotations
@@ -18,13 +21,15 @@ from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
 
+from app.viewer import SESSION_RE
+
 router = APIRouter(tags=["viewer"], include_in_schema=False)
 
 HOP = {"connection", "keep-alive", "transfer-encoding", "upgrade", "content-length", "server", "date"}
 
 
 def _upstream(request_or_ws) -> tuple[str, str]:
-    viewer = request_or_ws.app.state.lsm.viewer
+    viewer = request_or_ws.app.state.services.viewer
     if viewer is None:
         raise RuntimeError("no viewer")
     return f"http://127.0.0.1:{viewer.port}", f"ws://127.0.0.1:{viewer.port}"
@@ -35,8 +40,27 @@ async def viewer_root() -> RedirectResponse:
     return RedirectResponse("/viewer/", status_code=307)
 
 
+@router.get("/viewer/s/{sid}")
+async def viewer_session_root(sid: str, request: Request) -> RedirectResponse:
+    q = f"?{request.url.query}" if request.url.query else ""
+    return RedirectResponse(f"/viewer/s/{sid}/{q}", status_code=307)
+
+
+@router.get("/viewer/s/{sid}/{path:path}")
+async def viewer_session_http(sid: str, path: str, request: Request) -> Response:
+    """viser's page and files for one session's tab (the same files for every session)."""
+    if not SESSION_RE.match(sid):
+        return Response(b'{"error": "invalid session id in the viewer path", "field": "session"}', status_code=400,
+                        media_type="application/json")
+    return await _forward(path, request)
+
+
 @router.get("/viewer/{path:path}")
 async def viewer_http(path: str, request: Request) -> Response:
+    return await _forward(path, request)
+
+
+async def _forward(path: str, request: Request) -> Response:
     try:
         base, _ = _upstream(request)
     except RuntimeError:
@@ -56,7 +80,7 @@ async def viewer_http(path: str, request: Request) -> Response:
                         status_code=502, media_type="application/json")
 
 
-async def _bridge(ws: WebSocket) -> None:
+async def _bridge(ws: WebSocket, upstream_path: str = "/") -> None:
     try:
         _, base = _upstream(ws)
     except RuntimeError:
@@ -65,7 +89,7 @@ async def _bridge(ws: WebSocket) -> None:
     protocols = list(ws.scope.get("subprotocols") or [])
     try:
         upstream = await websockets.asyncio.client.connect(
-            base + "/", subprotocols=protocols or None, max_size=None, compression=None, open_timeout=10,
+            base + upstream_path, subprotocols=protocols or None, max_size=None, compression=None, open_timeout=10,
             ping_interval=None, close_timeout=2)
     except Exception:  # noqa: BLE001 - viewer down: refuse the socket
         await ws.close(code=1011)
@@ -104,6 +128,20 @@ async def _bridge(ws: WebSocket) -> None:
             await upstream.close()
         with contextlib.suppress(Exception):
             await ws.close(code=code if 1000 <= code < 5000 and code not in (1005, 1006) else 1000)
+
+
+@router.websocket("/viewer/s/{sid}")
+async def viewer_session_ws(ws: WebSocket, sid: str) -> None:
+    """The viewer socket of one session's tab: viser sees it at /s/<sid> and ties the client to the session."""
+    if not SESSION_RE.match(sid):
+        await ws.close(code=1008)
+        return
+    await _bridge(ws, f"/s/{sid}")
+
+
+@router.websocket("/viewer/s/{sid}/")
+async def viewer_session_ws_slash(ws: WebSocket, sid: str) -> None:
+    await viewer_session_ws(ws, sid)
 
 
 @router.websocket("/viewer")

@@ -1,0 +1,28 @@
+"""What a tab's 3D view shows: its map(s) and the height cut."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+import app.server.models as M
+from ..deps import MutableDep, ShownDep
+
+router = APIRouter(prefix="/api", tags=["view"])
+
+
+@router.post("/view", summary="Show a map (and optionally a second one beside it); re-runs the current query")
+def set_view(req: M.ViewRequest, session: MutableDep) -> dict:
+    out = session.show(req.main_id, req.compare_id)
+    return {"main_id": out["main_id"], "compare_id": out["compare_id"], "query": out.get("query"),
+            "legend": out.get("legend") or session.legend, "cut": out.get("cut")}
+
+
+@router.post("/view/cut", response_model=M.CutState,
+             summary="Height cut of the 3D view: hide the ceiling (auto), show everything (none), or cut at z")
+def set_cut(req: M.CutRequest, session: MutableDep):
+    return session.set_cut(req.mode, req.z)
+
+
+@router.get("/view/cut", response_model=M.CutState, summary="The current height cut")
+def get_cut(session: ShownDep):
+    return session.cut_state()

@@ -1,0 +1,200 @@
+"""Geometry of the 3D view without viser: cameras, click rays, screen rectangles, per-map point arrays.
+
+Pure helpers find voxels from the viewer's pointer events: :func:`ray_pick` (a click ray -> the
+nearest voxel cube along it) and :func:`rect_select` (a screen rectangle under a camera -> the
+voxels whose centres project inside it). :class:`GeometryCache` holds what every scene showing a
+map shares, once per loaded map: its voxel centres as float32, its bounds, the height under its
+ceiling and the rows below a height cut.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from viser import transforms as vtf
+
+from backend.latent_map import LatentMap
+
+__all__ = ["CameraPose", "GeometryCache", "MapGeometry", "box_segments", "camera_looking_at", "project",
+           "ray_pick", "rect_select"]
+
+
+# ---------------------------------------------------------------------------------------------
+# cameras
+
+@dataclass(frozen=True)
+class CameraPose:
+    """A camera as viser reports it: OpenCV convention (x right, y down, z forward)."""
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float]
+    wxyz: tuple[float, float, float, float]
+    fov: float  # vertical field of view, radians
+    aspect: float  # width / height
+    width: int
+    height: int
+    timestamp: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"position": list(self.position), "look_at": list(self.look_at), "up": list(self.up),
+                "fov": self.fov, "aspect": self.aspect, "width": self.width, "height": self.height}
+
+
+def camera_looking_at(position: Sequence[float], look_at: Sequence[float], up: Sequence[float] = (0, 0, 1), *,
+                      fov: float = np.deg2rad(75.0), aspect: float = 1.0, width: int = 0, height: int = 0) -> CameraPose:
+    """A :class:`CameraPose` from position, look-at point and up vector (OpenCV axes, as viser's)."""
+    p = np.asarray(position, np.float64)
+    z = np.asarray(look_at, np.float64) - p
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    if np.linalg.norm(x) < 1e-9:  # looking along the up vector: pick any right direction
+        x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    wxyz = vtf.SO3.from_matrix(np.stack([x, y, z], axis=1)).wxyz  # world_from_camera
+    return CameraPose(tuple(float(v) for v in p), tuple(float(v) for v in look_at), tuple(float(v) for v in up),
+                      tuple(float(v) for v in wxyz), float(fov), float(aspect), int(width), int(height), 0.0)
+
+
+def project(positions: np.ndarray, cam: CameraPose) -> tuple[np.ndarray, np.ndarray]:
+    """Screen coordinates (N, 2) in [0, 1] (OpenCV image convention) and depth (N,)."""
+    R = vtf.SO3(np.asarray(cam.wxyz, np.float64)).normalize().as_matrix()  # world_from_camera
+    p = (np.asarray(positions, np.float64) - np.asarray(cam.position)) @ R  # camera coordinates
+    z = p[:, 2]
+    ty = np.tan(cam.fov / 2.0)
+    tx = ty * cam.aspect
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = 0.5 + 0.5 * (p[:, 0] / z) / tx
+        v = 0.5 + 0.5 * (p[:, 1] / z) / ty
+    return np.stack([u, v], axis=1), z
+
+
+def rect_select(positions: np.ndarray, cam: CameraPose, screen_min: Sequence[float],
+                screen_max: Sequence[float]) -> np.ndarray:
+    """Boolean (N,) mask of voxels in front of the camera whose centres project into the rectangle."""
+    uv, z = project(positions, cam)
+    lo = np.minimum(screen_min, screen_max)
+    hi = np.maximum(screen_min, screen_max)
+    return (z > 0) & (uv[:, 0] >= lo[0]) & (uv[:, 0] <= hi[0]) & (uv[:, 1] >= lo[1]) & (uv[:, 1] <= hi[1])
+
+
+def ray_pick(positions: np.ndarray, origin: Sequence[float], direction: Sequence[float], *,
+             cell_size: float) -> int | None:
+    """Row of the first voxel cube (edge ``cell_size``, centred on ``positions``) the ray enters.
+
+    Candidates are the voxels whose centre lies within the cube's circumradius of the ray; the
+    exact ray / axis-aligned box (slab) test then picks the nearest entry. None when nothing is hit.
+    """
+    o = np.asarray(origin, np.float64)
+    d = np.asarray(direction, np.float64)
+    nd = np.linalg.norm(d)
+    if not np.isfinite(nd) or nd == 0 or not np.all(np.isfinite(o)):
+        return None
+    d = d / nd
+    rel = np.asarray(positions, np.float64) - o
+    t = rel @ d
+    perp2 = np.einsum("ij,ij->i", rel, rel) - t * t
+    r = 0.5 * np.sqrt(3.0) * cell_size
+    cand = np.flatnonzero((t > -r) & (perp2 <= r * r))
+    if cand.size == 0:
+        return None
+    h = cell_size / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (positions[cand] - h - o) * inv
+        t2 = (positions[cand] + h - o) * inv
+    t1 = np.where(np.isnan(t1), -np.inf, t1)
+    t2 = np.where(np.isnan(t2), np.inf, t2)
+    t_in = np.minimum(t1, t2).max(axis=1)
+    t_out = np.maximum(t1, t2).min(axis=1)
+    hit = (t_in <= t_out) & (t_out > 0)
+    if not hit.any():
+        return None
+    k = np.flatnonzero(hit)
+    return int(cand[k[np.argmin(np.maximum(t_in[k], 0.0))]])
+
+
+def box_segments(boxes: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """(12 * B, 2, 3) float32 edges of axis-aligned boxes given as (min corner, max corner)."""
+    segs = []
+    for lo, hi in boxes:
+        c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        for a in range(8):
+            for b in range(a + 1, 8):
+                if bin(a ^ b).count("1") == 1:
+                    segs.append([c[a], c[b]])
+    return np.asarray(segs, np.float32).reshape(-1, 2, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# per-map arrays shared by every scene
+
+@dataclass
+class MapGeometry:
+    """What the viewer needs of one map, computed once and shared by every scene that shows it."""
+
+    points: np.ndarray  # (N, 3) float32 voxel centres in map coordinates
+    lo: np.ndarray  # (3,) min corner of the centres
+    hi: np.ndarray  # (3,) max corner
+    ceiling_z: float | None  # height just below the ceiling (GT labels), map coordinates
+    _below: OrderedDict = field(default_factory=OrderedDict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def below(self, z: float | None) -> tuple[np.ndarray | None, np.ndarray]:
+        """(rows, points) of the voxels at or below height ``z``; (None, all points) when z is None.
+
+        A few cuts per map are kept: the sessions showing a map mostly share the same cut
+        (the ceiling), so they share these arrays too.
+        """
+        if z is None:
+            return None, self.points
+        key = round(float(z), 6)
+        with self._lock:
+            hit = self._below.get(key)
+            if hit is not None:
+                self._below.move_to_end(key)
+                return hit
+        rows = np.flatnonzero(self.points[:, 2] <= key).astype(np.int32)
+        hit = (rows, np.ascontiguousarray(self.points[rows]))
+        with self._lock:
+            self._below[key] = hit
+            while len(self._below) > 4:
+                self._below.popitem(last=False)
+        return hit
+
+
+def _ceiling_z(m: LatentMap, points: np.ndarray) -> float | None:
+    if m.labels is None:
+        return None
+    lab = m.label_set.find("ceiling")
+    if lab is None:
+        return None
+    z = points[m.labels == lab, 2]
+    if z.size < 50:
+        return None
+    return float(np.percentile(z, 5)) - 0.5 * m.cell_size
+
+
+class GeometryCache:
+    """:class:`MapGeometry` per loaded map, dropped with the map (weak keys): thread-safe."""
+
+    def __init__(self) -> None:
+        self._by_map: "weakref.WeakKeyDictionary[LatentMap, MapGeometry]" = weakref.WeakKeyDictionary()
+        self._lock = threading.Lock()
+
+    def __call__(self, m: LatentMap) -> MapGeometry:
+        with self._lock:
+            g = self._by_map.get(m)
+        if g is not None:
+            return g
+        pts = np.ascontiguousarray(m.positions, dtype=np.float32)
+        g = MapGeometry(pts, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64),
+                        _ceiling_z(m, pts))
+        with self._lock:
+            return self._by_map.setdefault(m, g)
