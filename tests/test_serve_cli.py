@@ -25,7 +25,8 @@ def test_serve_starts_and_ctrl_c_frees_the_port(tmp_path):
     port = _free_port()
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", str(path), "--host", "127.0.0.1",
-                          "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+                          "--port", str(port), "--session-timeout", "600", "--max-sessions", "3"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         deadline = time.time() + 120
         ready = False
@@ -40,6 +41,12 @@ def test_serve_starts_and_ctrl_c_frees_the_port(tmp_path):
         assert ready, "dashboard never became ready"
         page = httpx.get(f"http://127.0.0.1:{port}/", timeout=5)
         assert page.status_code == 200 and "LSM Inspector" in page.text
+        # --max-sessions 3: a fourth tab pushes out the least recently used one
+        for k in range(4):
+            r = httpx.get(f"http://127.0.0.1:{port}/api/session", headers={"X-LSM-Session": f"servetab{k:02d}"},
+                          timeout=30)
+            assert r.status_code == 200 and r.json()["id"] == f"servetab{k:02d}"
+        assert httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5).json()["sessions"] == 3
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=60)
     finally:
@@ -49,3 +56,12 @@ def test_serve_starts_and_ctrl_c_frees_the_port(tmp_path):
     assert f"http://127.0.0.1:{port}/" in out and "stopped" in out
     with socket.socket() as s:  # the port is free again
         s.bind(("127.0.0.1", port))
+
+
+def test_serve_rejects_bad_session_limits(tmp_path):
+    path = make_room_map(tmp_path / "room.lsm.h5")
+    for flag, value in (("--session-timeout", "0"), ("--max-sessions", "0")):
+        p = subprocess.run([sys.executable, "-m", "app.cli", "serve", str(path), "--port", str(_free_port()),
+                            flag, value], capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "HF_HUB_OFFLINE": "1"})
+        assert p.returncode == 2 and flag in p.stderr, (p.returncode, p.stderr[-500:])

@@ -300,6 +300,14 @@ def test_viewer_clients_tied_to_their_session(dash):
             b.post("/api/session/follow", json={"presenter": None})
             col_b_now = session_of(dash, b).scene.clouds[0].colors.tobytes()
             wait_until(lambda: any(col_b_now in raw for raw in vb.raw()[n_b:]), what="the follower's own scene")
+            # a dropped session's nodes leave its clients
+            n_a = len(va.raw())
+            assert dash.services.sessions.drop(sid_of(a))
+
+            def removed():
+                return any(m.get("type") == "RemoveSceneNodeMessage" and m.get("name") == "/maps/m0"
+                           for raw in va.raw()[n_a:] for m in viser_frame(raw))
+            wait_until(removed, what="the dropped session's nodes to go")
         finally:
             va.close()
             vb.close()

@@ -3,9 +3,10 @@
 :class:`EventBus` fans small JSON events out to the open pages. An event is *global* (encoder
 status, the shared eval run) or belongs to one *session* (its query summary, pick, selection,
 camera, per-class table, follow changes). A subscriber is one page's event stream: it gets the
-global events and those of its own session, or, while its session follows a presenter, those
-of the presenter (the bus asks ``presenter_of`` at publish time, so a follow takes effect at
-once for open streams).
+global events and those of its own session and, while its session follows a presenter, the
+presenter's ``FORWARDED`` ones (what it shows; the presenter's own ``follow`` events are about
+the presenter and stay with it). The bus asks ``presenter_of`` at publish time, so a follow
+takes effect at once for open streams.
 
 :class:`Job` runs a function in a thread and reports its progress as ``job`` events.
 """
@@ -21,6 +22,7 @@ from backend.errors import LSMError
 from backend.jsonsafe import clean
 
 REPLAYED = ("status", "job")  # global events a new stream gets at once (the latest of each kind)
+FORWARDED = ("query", "camera", "pick", "selection", "job")  # a presenter's events its followers' streams get
 
 
 class Subscription:
@@ -85,7 +87,7 @@ class EventBus:
             subs = list(self._subs)
         for sub in subs:
             if session is None or sub.session == session or (
-                    sub.session is not None and self.presenter_of(sub.session) == session):
+                    kind in FORWARDED and sub.session is not None and self.presenter_of(sub.session) == session):
                 sub.put(ev)
         return ev
 
