@@ -41,14 +41,14 @@ class Services:
                  max_sessions: int = 64) -> None:
         self.started = time.time()
         self.bus = EventBus()
-        self.catalogue = MapCatalogue(paths, encoder_id=encoder_id, force_encoder=force_encoder,
-                                      max_loaded=max_loaded, on_change=self._status_changed)
-        self.export_dir = Path(export_dir) if export_dir else Path.cwd() / "exports"
-        self.eval = EvalPanels(self.catalogue, self.bus, eval_dir=eval_dir, options=eval_options)
         self.viewer = viewer
         self.geometry = viewer.geometry if viewer is not None else GeometryCache()
         self.sessions = SessionManager(self._make_session, self.bus, timeout=session_timeout,
                                        max_sessions=max_sessions, clients_of=self.clients_of, active=self._active)
+        self.catalogue = MapCatalogue(paths, encoder_id=encoder_id, force_encoder=force_encoder,
+                                      max_loaded=max_loaded, on_change=self._status_changed)
+        self.export_dir = Path(export_dir) if export_dir else Path.cwd() / "exports"
+        self.eval = EvalPanels(self.catalogue, self.bus, eval_dir=eval_dir, options=eval_options)
         self._class_jobs: OrderedDict[tuple, Job] = OrderedDict()
         self._lock = threading.Lock()
         self._relays: dict[str, _CameraRelay] = {}
@@ -97,8 +97,7 @@ class Services:
             self.sessions.sweep()
 
     def _status_changed(self) -> None:
-        if hasattr(self, "sessions"):
-            self.bus.publish("status", self.status())
+        self.bus.publish("status", self.status())
 
     def status(self) -> dict:
         return {**self.catalogue.status(), "viewer_clients": self.viewer.n_clients if self.viewer else 0,
