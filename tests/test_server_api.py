@@ -274,6 +274,10 @@ def test_viewer_clients_tied_to_their_session(dash):
             assert not va.has_bytes(col_b) and not vb.has_bytes(col_a)
             clouds = [m for m in va.messages() if m.get("type") == "PointCloudMessage"]
             assert [m["name"] for m in clouds] == ["/maps/m0"] and clouds[0]["owner"] == str(ca.client_id)
+            # both clients' cloud handles hold the map's one array of voxel centres, not a copy each
+            ha = session_of(dash, a).scene._handles[ca.client_id][1]["/maps/m0"]
+            hb = session_of(dash, b).scene._handles[cb.client_id][1]["/maps/m0"]
+            assert ha._impl.props.points is hb._impl.props.points is session_of(dash, a).scene.clouds[0]._points
             # a recolour reaches only its own session's client
             n_b = len(vb.raw())
             a.post("/api/colour", json={"colour_by": "gt"})

@@ -38,7 +38,7 @@ from .colours import HIGHLIGHT, SELECTION
 from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments
 
 __all__ = ["MapCloud", "Scene", "Viewer", "ceiling_cut", "client_request_path", "pose_of", "session_of_path",
-           "SESSION_RE"]
+           "share_points", "SESSION_RE"]
 
 log = logging.getLogger("lsm.viewer")
 
@@ -52,7 +52,7 @@ _OVERLAYS = frozenset({"overlays"})
 
 
 # ---------------------------------------------------------------------------------------------
-# viser internals (one place, so that a viser upgrade fails loudly here)
+# viser internals (one place, so that a viser upgrade fails loudly here; tests/test_server_api.py)
 
 def client_request_path(server: Any, client_id: int) -> str:
     """The path of the websocket request viser client ``client_id`` connected with (e.g. ``/s/<sid>``).
@@ -76,6 +76,26 @@ def client_request_path(server: Any, client_id: int) -> str:
         raise RuntimeError(f"viser {viser.__version__}: a live connection has no request.path; "
                            f"update app.viewer.scene.client_request_path")
     return path
+
+
+def share_points(handle: Any, points: np.ndarray) -> None:
+    """Let a point cloud handle keep ``points`` itself instead of its private copy.
+
+    viser 1.1 copies every array of a node into its handle (``AssignablePropsBase.__init__``):
+    for a client-local cloud that is a copy of the map's voxel centres per client (12 bytes per
+    voxel). The scenes never assign ``points`` again (a cut re-adds the node), so the handle can
+    hold the shared, never-modified array. Raises ``RuntimeError`` when viser's internals changed.
+    """
+    try:
+        props = handle._impl.props
+        old = props.points
+    except AttributeError:
+        raise RuntimeError(f"viser {viser.__version__}: a point cloud handle has no _impl.props.points; "
+                           f"update app.viewer.scene.share_points") from None
+    if not (isinstance(old, np.ndarray) and old.shape == points.shape and old.dtype == points.dtype):
+        raise RuntimeError(f"viser {viser.__version__}: a point cloud handle keeps its points differently; "
+                           f"update app.viewer.scene.share_points")
+    props.points = points
 
 
 def session_of_path(path: str) -> str | None:
@@ -497,10 +517,12 @@ class Scene:
         pts, col = c._points, c._shown_colors()
         if len(pts) == 0:  # viser needs at least one point; park it out of sight
             pts, col = np.full((1, 3), -1e6, np.float32), c._colors[:1]
-        return client.scene.add_point_cloud(
+        h = client.scene.add_point_cloud(
             f"/maps/m{c.slot}", pts, col, position=tuple(float(v) for v in c.offset),
             point_size=c.latent_map.cell_size * self._point_scale, point_shape="square", precision="float32",
             point_shading="flat")
+        share_points(h, pts)
+        return h
 
     def _add_overlay(self, client: Any, name: str, ov: _Overlay) -> Any:
         a = ov.args
