@@ -18,6 +18,7 @@ from _server import make_room_set
 
 from app.services import Services
 from app.services.colouring import Colouring, SlotInput, base_colours, colour_slots
+from app.services.exports import default_stem, metrics_rows
 from app.services.jobs import EventBus
 from app.services.session import SessionManager
 from app.viewer import camera_looking_at, colours as pal, rect_select
@@ -86,7 +87,8 @@ def test_sessions_are_isolated_and_share_the_heavy_parts(services, maps, enc):
     np.testing.assert_array_equal((sb.scene.clouds[0].colors == pal.MATCH).all(axis=1), want_b.mask)
     sa.set_colour("gt")
     assert sb.colouring.colour_by == "match" and sb.legend["colour_by"] == "match"
-    assert sa.metrics_rows()[0]["query"] == "sofa" and sb.metrics_rows()[0]["query"] == "bed"
+    assert metrics_rows(sa)[0]["query"] == "sofa" and metrics_rows(sb)[0]["query"] == "bed"
+    assert default_stem(sa) == "room01_sim-a_sofa_threshold"
     # shared: the map object, its points (the very array every scene hands to its clients)
     ca, cb = sa.scene.clouds[0], sb.scene.clouds[0]
     assert ca.latent_map is cb.latent_map and ca._points is cb._points and ca._points.dtype == np.float32

@@ -35,8 +35,33 @@ def check_name(name: str, *, field: str = "name") -> str:
     return name
 
 
+def default_stem(session: Session) -> str:
+    """``<main map>_<query text>_<mode>`` (file-name safe), or the map id before a query."""
+    with session.lock:
+        q = session.query
+        base = session.main_id + (f"_{re.sub(r'[^A-Za-z0-9]+', '-', q.text).strip('-')[:40]}_{q.mode}" if q else "")
+    return re.sub(r"[^A-Za-z0-9._-]", "_", base)[:100] or "export"
+
+
 def export_stem(session: Session, name: str | None) -> str:
-    return check_name(name) if name else session.default_export_stem()
+    return check_name(name) if name else default_stem(session)
+
+
+def metrics_rows(session: Session) -> list[dict]:
+    """One row per shown map: map, method, encoder, cell size, query, mode, options, GT, counts, metrics."""
+    s = session.summary()
+    q = s.get("query") or {}
+    rows = []
+    for slot in s["slots"]:
+        mt = slot.get("metrics") or {}
+        info = slot["map"]
+        rows.append({"map": slot["map_id"], "scene": info["scene"], "method": info["method"],
+                     "encoder": info["encoder"], "cell_size": info["cell_size"], "simulated": info["simulated"],
+                     "query": q.get("text"), "mode": q.get("mode"), "templates": q.get("templates"),
+                     "threshold": q.get("threshold"), "gt": ";".join(slot.get("gt_labels") or []),
+                     "n_voxels": slot["n_voxels"], "n_matches": slot.get("n_matches"),
+                     **{k: mt.get(k) for k in ("tp", "fp", "fn", "tn", "precision", "recall", "f1", "iou")}})
+    return rows
 
 
 def _font(size: int):
@@ -126,14 +151,15 @@ def build(session: Session, kind: str, *, render: Callable[[], np.ndarray] | Non
     if kind == "ply":
         from backend.io.export import export_points
 
-        parts = session.colours_now()
+        with session.lock:  # every voxel of every shown map, in the colours its viewer clients have
+            parts = [(c.positions, np.array(c.colors)) for c in session.scene.clouds]
         if not parts:
             raise LSMError("nothing is shown in the viewer", status=409)
         with tempfile.TemporaryDirectory(prefix="lsm-export-") as d:
             f = Path(d) / "voxels.ply"
             export_points(f, np.concatenate([p for p, _ in parts]), np.concatenate([c for _, c in parts]))
             return f.read_bytes()
-    rows = session.metrics_rows()
+    rows = metrics_rows(session)
     if kind == "json":
         return json.dumps(clean({"query": session.summary().get("query"), "rows": rows}), indent=2).encode()
     if kind == "csv":

@@ -33,8 +33,8 @@ from backend.query import QueryParams, QueryResult, Truth, TruthParams, get_mode
 
 from app.viewer import CameraPose, Scene
 
-from .inspect import instance_rows, pick, select, voxel_info
 from .colouring import Colouring, SlotInput, base_colours, colour_slots
+from .inspect import instance_rows, pick, select, voxel_info
 from .jobs import EventBus
 from .maps import MapCatalogue
 from .panels import confusion, query_panels
@@ -393,34 +393,6 @@ class Session:
         if now - self._camera_event >= CAMERA_EVENT_S:
             self._camera_event = now
             self._publish("camera", self.camera)
-
-    # ------------------------------------------------------------------ exports
-    def default_export_stem(self) -> str:
-        with self.lock:
-            q = self.query
-            base = self.main_id + (f"_{re.sub(r'[^A-Za-z0-9]+', '-', q.text).strip('-')[:40]}_{q.mode}" if q else "")
-        return re.sub(r"[^A-Za-z0-9._-]", "_", base)[:100] or "export"
-
-    def metrics_rows(self) -> list[dict]:
-        """One row per shown map: map, method, encoder, cell size, query, mode, options, GT, counts, metrics."""
-        s = self.summary()
-        q = s.get("query") or {}
-        rows = []
-        for slot in s["slots"]:
-            mt = slot.get("metrics") or {}
-            info = slot["map"]
-            rows.append({"map": slot["map_id"], "scene": info["scene"], "method": info["method"],
-                         "encoder": info["encoder"], "cell_size": info["cell_size"], "simulated": info["simulated"],
-                         "query": q.get("text"), "mode": q.get("mode"), "templates": q.get("templates"),
-                         "threshold": q.get("threshold"), "gt": ";".join(slot.get("gt_labels") or []),
-                         "n_voxels": slot["n_voxels"], "n_matches": slot.get("n_matches"),
-                         **{k: mt.get(k) for k in ("tp", "fp", "fn", "tn", "precision", "recall", "f1", "iou")}})
-        return rows
-
-    def colours_now(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(world positions, colours) of every voxel of every shown map, as the viewer has them."""
-        with self.lock:
-            return [(c.positions, np.array(c.colors)) for c in self.scene.clouds]
 
     def state(self) -> dict:
         """This session's whole state (GET /api/session, without the follow fields)."""

@@ -581,44 +581,47 @@ class Viewer:
         srv.scene.set_up_direction("+z")
         srv.scene.world_axes.visible = False
 
-        @srv.on_client_connect
-        async def _(client) -> None:  # on viser's event loop, while the handshake's connection is live
-            try:
-                sid = session_of_path(client_request_path(srv, client.client_id))
-            except LookupError:
-                return
-            with self._lock:
-                self._clients[client.client_id] = (sid, client)
-            self._pool.submit(self._connected, sid, client)
+        srv.on_client_connect(self._on_viser_connect)
+        srv.on_client_disconnect(self._on_viser_disconnect)
+        srv.scene.on_click()(self._on_viser_click)
+        srv.scene.on_rect_select(modifier="shift")(self._on_viser_rect)
 
-        @srv.on_client_disconnect
-        def _(client) -> None:
-            with self._lock:
-                sid, _ = self._clients.pop(client.client_id, (None, None))
-                self._cameras.pop(client.client_id, None)
-                scenes = list(self._broadcast)
-            for s in scenes:
-                s.forget(client.client_id)
-            for cb in list(self._disconnect_cbs):
-                _guard(cb, sid, client)
+    # -------------------------------------------------------------- viser's events
+    async def _on_viser_connect(self, client) -> None:
+        """On viser's event loop, while the handshake's connection is live: read the client's session."""
+        try:
+            sid = session_of_path(client_request_path(self._server, client.client_id))
+        except LookupError:
+            return
+        with self._lock:
+            self._clients[client.client_id] = (sid, client)
+        self._pool.submit(self._connected, sid, client)
 
-        @srv.scene.on_click()
-        def _(event) -> None:
-            sid = self.client_session(event.client_id)
-            for cb in list(self._click_cbs):
-                _guard(cb, sid, event.client_id, tuple(event.ray_origin), tuple(event.ray_direction))
+    def _on_viser_disconnect(self, client) -> None:
+        with self._lock:
+            sid, _ = self._clients.pop(client.client_id, (None, None))
+            self._cameras.pop(client.client_id, None)
+            scenes = list(self._broadcast)
+        for s in scenes:
+            s.forget(client.client_id)
+        for cb in list(self._disconnect_cbs):
+            _guard(cb, sid, client)
 
-        @srv.scene.on_rect_select(modifier="shift")
-        def _(event) -> None:
-            sid = self.client_session(event.client_id)
-            with self._lock:
-                cam = self._cameras.get(event.client_id)
-            try:
-                cam = pose_of(event.client.camera)
-            except Exception:  # noqa: BLE001 - camera not reported yet
-                pass
-            for cb in list(self._rect_cbs):
-                _guard(cb, sid, event.client_id, tuple(event.screen_min), tuple(event.screen_max), cam)
+    def _on_viser_click(self, event) -> None:
+        sid = self.client_session(event.client_id)
+        for cb in list(self._click_cbs):
+            _guard(cb, sid, event.client_id, tuple(event.ray_origin), tuple(event.ray_direction))
+
+    def _on_viser_rect(self, event) -> None:
+        sid = self.client_session(event.client_id)
+        with self._lock:
+            cam = self._cameras.get(event.client_id)
+        try:
+            cam = pose_of(event.client.camera)
+        except Exception:  # noqa: BLE001 - camera not reported yet
+            pass
+        for cb in list(self._rect_cbs):
+            _guard(cb, sid, event.client_id, tuple(event.screen_min), tuple(event.screen_max), cam)
 
     def _connected(self, sid: str | None, client: Any) -> None:
         @client.camera.on_update
@@ -724,15 +727,6 @@ class Viewer:
             ranked = [(self._cameras[c.client_id].timestamp, k, c) for k, c in enumerate(clients)
                       if c.client_id in self._cameras]
         return max(ranked, key=lambda t: t[:2])[2] if ranked else None
-
-    def wait_for_client(self, session_id: str | None = None, timeout: float = 10.0) -> bool:
-        t0 = time.time()
-        while time.time() - t0 < timeout:
-            cs = self.all_clients() if session_id is None else self.clients_of(session_id)
-            if any(self.camera_of(c.client_id) is not None for c in cs):
-                return True
-            time.sleep(0.05)
-        return False
 
     def render(self, client: Any, *, width: int | None = None, height: int | None = None,
                timeout: float = 20.0) -> np.ndarray:
