@@ -328,3 +328,13 @@ def test_pick_select_and_voxel(services, maps):
     with pytest.raises(LSMError) as e:
         s.voxel("room01_sim-a", m.n)
     assert e.value.status == 404 and e.value.field == "row"
+
+
+def test_viser_internals_fail_loudly():
+    """The two viser internals the viewer relies on raise a clear error when they are not there."""
+    from app.viewer import client_request_path, share_points
+
+    with pytest.raises(RuntimeError, match="client_request_path"):
+        client_request_path(object(), 0)
+    with pytest.raises(RuntimeError, match="share_points"):
+        share_points(object(), np.zeros((3, 3), np.float32))
