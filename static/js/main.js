@@ -93,6 +93,7 @@ async function init() {
   if (UI.text.trim()) await runQuery(); else updateHash();
   refreshEval();
   if (h.follow && h.follow !== SID) await startFollowing(h.follow);
+  document.body.dataset.ready = "1";
 }
 
 // for the browser tests and the console
