@@ -479,7 +479,8 @@ def test_query_options_and_ground_truth(client, maps):
     m_tn = slot["metrics"]["tp"] + slot["metrics"]["fp"] + slot["metrics"]["fn"] + slot["metrics"]["tn"]
     assert m_tn == m.n  # include_void: every voxel is evaluated
     q = client.get("/api/query").json()["query"]
-    assert q["postprocess"] == body["postprocess"] and q["gt"] == body["gt"] and q["negatives"] == "labels"
+    assert {k: q["postprocess"][k] for k in body["postprocess"]} == body["postprocess"]  # (others: defaults)
+    assert q["gt"] == body["gt"] and q["negatives"] == "labels"
     # free text with automatic GT: no metrics, an explanation instead
     slot = client.post("/api/query", json={"text": "place to sit"}).json()["slots"][0]
     assert slot["metrics"] is None and "not a label name" in slot["gt_note"]
