@@ -377,6 +377,7 @@ def test_sessions_bounded_and_dropped_when_idle(maps, tmp_path):
 def test_status_maps_labels_schema(client, maps):
     from backend.query import mode_names, query_schema
 
+    client.get("/api/session")  # this tab's session exists from its first per-tab request
     s = client.get("/api/status").json()
     assert s["ready"] and s["encoders"] == {"minilm": "ready"} and s["viewer_port"] > 0 and s["sessions"] >= 1
     ms = client.get("/api/maps").json()
