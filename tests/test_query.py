@@ -106,14 +106,16 @@ def _block_map(minilm, mask_cells, shape):
     return LatentMap(idx + 5, f, 0.05, meta=MapMeta(encoder="minilm"))
 
 
-def test_3d_postprocess_equals_scipy_on_dense_grid(minilm):
+def test_3d_dense_postprocess_equals_scipy_on_dense_grid(minilm):
+    """``3d-dense``, the 3D steps before issue 14 (the default ``3d`` is tested against its own
+    dense reference in tests/test_postprocess.py)."""
     rng = np.random.default_rng(1)
     shape = (14, 12, 9)
     cells = rng.random(shape) < 0.3
     m = _block_map(minilm, cells, shape)
     raw = run_query(m, "sofa", minilm, mode="vlmaps", postprocess_opts=PostProcess(where="none")).mask
     assert np.array_equal(raw, cells.reshape(-1))
-    got = run_query(m, "sofa", minilm, mode="vlmaps").mask
+    got = run_query(m, "sofa", minilm, mode="vlmaps", postprocess_opts=PostProcess(where="3d-dense")).mask
     # independent evaluation: pad (closing must not erode the border), scipy ops, crop
     p = 3 + 1 + 3 + 1
     g = np.pad(cells, p)
@@ -124,17 +126,18 @@ def test_3d_postprocess_equals_scipy_on_dense_grid(minilm):
     assert got.sum() > raw.sum()  # closing + dilation grow the mask
 
 
-def test_postprocess_steps_switch_individually(minilm):
+@pytest.mark.parametrize("where", ["3d", "3d-dense"])
+def test_postprocess_steps_switch_individually(minilm, where):
     shape = (9, 9, 9)
     cells = np.zeros(shape, bool)
     cells[4, 4, 4] = True
-    m = _block_map(minilm, cells, shape)
+    m = _block_map(minilm, cells, shape)  # every cell occupied, 0.05 m
     raw = cells.reshape(-1)
-    only_dil = postprocess(m, raw, PostProcess(closing=False, blur=False))
+    only_dil = postprocess(m, raw, PostProcess(where=where, closing=False, blur=False))
     assert only_dil.sum() == 7  # centre + 6 cross neighbours
-    only_blur = postprocess(m, raw, PostProcess(closing=False, dilation=False))
+    only_blur = postprocess(m, raw, PostProcess(where=where, closing=False, dilation=False))
     assert only_blur.sum() == 0  # an isolated voxel blurs below 0.5
-    nothing = postprocess(m, raw, PostProcess(closing=False, blur=False, dilation=False))
+    nothing = postprocess(m, raw, PostProcess(where=where, closing=False, blur=False, dilation=False))
     assert np.array_equal(nothing, raw)
 
 
@@ -188,15 +191,17 @@ def test_bad_mode_and_options(minilm, small_map):
 
 
 @pytest.mark.parametrize("closing,blur,thr,dilation", [(1, 1, 1, 1), (1, 0, 1, 1), (0, 1, 0, 1), (1, 1, 1, 0)])
-def test_postprocess_on_sparse_maps_equals_scipy_on_the_whole_box(closing, blur, thr, dilation):
-    """Sparse occupancy and a mask in one corner: the cropped grid gives the whole-box answer."""
+def test_3d_dense_on_sparse_maps_equals_scipy_on_the_whole_box(closing, blur, thr, dilation):
+    """``3d-dense`` on sparse occupancy, a mask in one corner: the cropped grid gives the
+    whole-box answer."""
     rng = np.random.default_rng(closing * 8 + blur * 4 + thr * 2 + dilation)
     shape = (30, 24, 10)
     occ = np.flatnonzero(rng.random(np.prod(shape)) < 0.4)
     idx = np.stack(np.unravel_index(occ, shape), 1)
     m = LatentMap(idx, rng.standard_normal((len(idx), 8)).astype(np.float32), 0.05)
     mask = (idx[:, 0] < 12) & (idx[:, 1] < 10) & (rng.random(len(idx)) < 0.6)
-    pp = PostProcess(closing=bool(closing), blur=bool(blur), threshold=bool(thr), dilation=bool(dilation))
+    pp = PostProcess(where="3d-dense", closing=bool(closing), blur=bool(blur), threshold=bool(thr),
+                     dilation=bool(dilation))
     got = postprocess(m, mask, pp)
     p = 10
     g = np.pad(m.to_dense(mask, fill=False), p)

@@ -33,7 +33,9 @@ class EvalOptions:
     - ``templates``: template set of the text embeddings for threshold / vlmaps / relevancy;
       ``segmentation_templates`` the one for segmentation (None: the same).
     - ``threshold``: tau of ``threshold`` mode. Threshold-free summaries use the same scores.
-    - ``negatives``, ``postprocess``: vlmaps mode (``other`` / ``labels``; ``3d`` / ``topdown`` / ``none``).
+    - ``negatives``, ``postprocess``: vlmaps mode (``other`` / ``labels``; ``3d`` (on the occupied
+      voxels, sizes in metres) / ``3d-dense`` (the dense grid, sizes in cells, before issue 14) /
+      ``topdown`` / ``none``; methods.md §2.2).
     - ``absent``: ``skip`` (paper: rows with an empty truth are not averaged) or ``zero``.
     - ``include_void``: void/unlabeled voxels count as negatives instead of being excluded.
     - ``subsample`` (ratio, None = every voxel), ``subsample_min``, ``seed``: §4.1 sampling of the

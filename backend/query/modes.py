@@ -4,8 +4,9 @@
   text); mask = predicted == q; score = cos(f, t_q) - max over the other candidates.
 - ``threshold``: score = cos(f, t_q); mask = score >= threshold.
 - ``vlmaps``: score = cos(f, t_q) - max_n cos(f, t_n) over the negatives ("other", or every label
-  name plus "other"); mask = score > 0, then post-processing on the dense grid (closing, blur,
-  threshold, dilation; in 3D, or top-down in 2D as the reference code does).
+  name plus "other"); mask = score > 0, then the post-processing (closing, blur, threshold,
+  dilation; on the occupied voxels in 3D, on the dense grid, or top-down in 2D as the reference
+  code does: backend/query/postprocess.py).
 - ``relevancy``: LERF-style r = min_n exp(s_q/T) / (exp(s_q/T) + exp(s_n/T)); mask = r >= cutoff.
 
 Zero feature vectors have similarity 0 with everything and are never predicted as any label.
@@ -21,13 +22,11 @@ import numpy as np
 
 from ..encoders import TextEncoder, embed_texts
 from ..latent_map import LatentMap
+from .options import POSTPROCESS_OPTIONS
 from .params import DEFAULT_MODE, QueryParams
 from .postprocess import postprocess
 from .registry import QueryMode, QueryResult, Scored, get_mode, mode_names, register_mode
 from .segmentation import SCORE_NAME, SegmentationCache, label_candidates, label_of, segment
-
-POSTPROCESS_OPTIONS = ("postprocess.where", "postprocess.closing", "postprocess.blur", "postprocess.threshold",
-                       "postprocess.dilation")
 
 
 # ---------------------------------------------------------------------------------- segmentation

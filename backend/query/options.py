@@ -154,11 +154,15 @@ def check_known(flat: Mapping[str, Any], known: list[str], *, what: str, prefix:
             raise LSMError(f"unknown {what} option {k!r}; expected some of {', '.join(known)}", field=prefix + k)
 
 
-# VLMaps post-processing: the fixed step sizes (methods.md §2.2); the switches are options below.
+# VLMaps post-processing (methods.md §2.2). The reference code's step sizes in cells, kept by the
+# ``3d-dense`` and ``topdown`` ways; ``3d`` takes its sizes in metres from the options below, whose
+# defaults are these at the VLMaps cell of 0.05 m (3 cells = 0.15 m, 0.8 cells = 0.04 m, 1 cell).
 CLOSING_ITERATIONS = 3
 SIGMA = 0.8
 TRUNCATE = 3.0
 DILATION_ITERATIONS = 1
+VLMAPS_CELL = 0.05
+WHERE = ("3d", "3d-dense", "topdown", "none")  # the ways of postprocess.where, the first the default
 
 OPTIONS: tuple[Option, ...] = (
     Option("templates", "choice", "none", "Templates", "prompt template set averaged into the text embedding",
@@ -167,23 +171,43 @@ OPTIONS: tuple[Option, ...] = (
            "mask = cosine similarity >= tau", min=-1.0, max=1.0, step=0.005),
     Option("negatives", "choice", "other", "Negatives",
            "compare against 'other', or against every label name plus 'other'", choices=("other", "labels")),
-    Option("postprocess.where", "choice", "3d", "Post-processing",
-           "on the 3D grid, top-down in 2D (the reference code), or none", choices=("3d", "topdown", "none"),
+    Option("postprocess.where", "choice", WHERE[0], "Post-processing",
+           "3d: on the occupied voxels (blur normalised by occupancy, sizes in metres: one-voxel-thick surfaces "
+           "survive); 3d-dense: on the dense grid around the mask with the reference code's sizes in cells "
+           "(before issue 14); topdown: in 2D over height, as the reference code; none", choices=WHERE,
            cli="postprocess"),
     Option("postprocess.closing", "bool", True, "Closing",
-           f"binary closing, {CLOSING_ITERATIONS} iterations of the 6-connected cross", cli="closing"),
-    Option("postprocess.blur", "bool", True, "Blur", f"Gaussian blur of the mask, sigma {SIGMA:g} voxels",
-           cli="blur"),
+           f"binary closing with the 6-connected cross (3d: 'Closing size' in metres; 3d-dense, topdown: "
+           f"{CLOSING_ITERATIONS} iterations)", cli="closing"),
+    Option("postprocess.closing_m", "float", round(CLOSING_ITERATIONS * VLMAPS_CELL, 6), "Closing size (m)",
+           f"3d: closing iterations = this size in metres / the cell size, rounded to the nearest whole number "
+           f"(halves up); {CLOSING_ITERATIONS * VLMAPS_CELL:g} m = {CLOSING_ITERATIONS} cells at "
+           f"{VLMAPS_CELL:g} m", min=0.0, max=1.0, step=0.01, cli="closing-m"),
+    Option("postprocess.blur", "bool", True, "Blur",
+           f"Gaussian blur of the mask (3d: divided by the same blur of the occupied voxels, sigma 'Blur sigma' "
+           f"in metres; 3d-dense, topdown: sigma {SIGMA:g} cells), truncated at {TRUNCATE:g} sigma", cli="blur"),
+    Option("postprocess.sigma_m", "float", round(SIGMA * VLMAPS_CELL, 6), "Blur sigma (m)",
+           f"3d: blur sigma in metres (sigma in cells = this / the cell size, not rounded); "
+           f"{SIGMA * VLMAPS_CELL:g} m = {SIGMA:g} cells at {VLMAPS_CELL:g} m", min_exclusive=0.0, max=0.5,
+           step=0.005, cli="sigma-m"),
     Option("postprocess.threshold", "bool", True, "Threshold 0.5",
            "threshold the blurred mask at 0.5 (off: every blurred value > 0 matches)", cli="thr"),
     Option("postprocess.dilation", "bool", True, "Dilation",
-           f"binary dilation, {DILATION_ITERATIONS} iteration(s) of the cross", cli="dilation"),
+           f"binary dilation with the cross (3d: 'Dilation size' in metres, over occupied voxels; 3d-dense, "
+           f"topdown: {DILATION_ITERATIONS} iteration)", cli="dilation"),
+    Option("postprocess.dilation_m", "float", round(DILATION_ITERATIONS * VLMAPS_CELL, 6), "Dilation size (m)",
+           f"3d: dilation iterations = this size in metres / the cell size, rounded to the nearest whole number "
+           f"(halves up); {DILATION_ITERATIONS * VLMAPS_CELL:g} m = {DILATION_ITERATIONS} cell at "
+           f"{VLMAPS_CELL:g} m", min=0.0, max=0.5, step=0.01, cli="dilation-m"),
     Option("relevancy_negatives", "texts", ("object", "things", "stuff", "texture"), "Negatives",
            "canonical negative phrases", min_items=1, max_items=32),
     Option("temperature", "float", 0.1, "Temperature", "softmax temperature T", min_exclusive=0.0, max=100.0,
            step=0.01),
     Option("cutoff", "float", 0.5, "Cut-off", "mask = relevancy >= cut-off", min=0.0, max=1.0, step=0.005),
 )
+
+# the schema names of the post-processing options (the fields of PostProcess), in table order
+POSTPROCESS_OPTIONS: tuple[str, ...] = tuple(o.name for o in OPTIONS if o.name.startswith("postprocess."))
 
 TRUTH_OPTIONS: tuple[Option, ...] = (
     Option("gt.mode", "choice", "auto", "Ground truth",

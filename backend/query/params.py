@@ -9,47 +9,95 @@ backend/query/options.py); a request body or a share link is read with
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 from ..encoders import MAX_TEXT_CHARS
 from ..errors import LSMError
-from .options import (CLOSING_ITERATIONS, DILATION_ITERATIONS, OPTIONS, SIGMA, TRUNCATE, TRUTH_OPTIONS, Option,
-                      check_known, flatten, option)
+from .options import (CLOSING_ITERATIONS, DILATION_ITERATIONS, OPTIONS, POSTPROCESS_OPTIONS, SIGMA, TRUNCATE,
+                      TRUTH_OPTIONS, Option, check_known, flatten, option)
 from .registry import get_mode, modes
 
 DEFAULT_MODE = "segmentation"  # an informative first picture (issue 8 §3: vlmaps against "other" is not)
-PP = "postprocess."  # schema names of the PostProcess switches start with this
+PP = "postprocess."  # schema names of the PostProcess options start with this
 
 
 @dataclass(frozen=True)
 class PostProcess:
-    """VLMaps post-processing steps (methods.md §2.2): where they run and which are switched on,
-    plus the fixed step sizes of the reference code."""
+    """VLMaps post-processing steps (methods.md §2.2): where they run (``where``), which are switched
+    on, and their sizes. ``3d`` takes the sizes in metres (``closing_m``, ``sigma_m``,
+    ``dilation_m``; converted to each map's cells by :meth:`in_cells`); ``3d-dense`` and
+    ``topdown`` keep the reference code's fixed sizes in cells (``closing_iterations``, ``sigma``,
+    ``dilation_iterations``). ``truncate`` (kernel radius in sigmas) is shared."""
 
     where: str = option("postprocess.where").default
     closing: bool = option("postprocess.closing").default
+    closing_m: float = option("postprocess.closing_m").default
     blur: bool = option("postprocess.blur").default
+    sigma_m: float = option("postprocess.sigma_m").default
     threshold: bool = option("postprocess.threshold").default
     dilation: bool = option("postprocess.dilation").default
+    dilation_m: float = option("postprocess.dilation_m").default
     closing_iterations: int = CLOSING_ITERATIONS
     sigma: float = SIGMA
     truncate: float = TRUNCATE
     dilation_iterations: int = DILATION_ITERATIONS
 
     def __post_init__(self):
-        for o in OPTIONS:
-            if o.name.startswith(PP):
-                object.__setattr__(self, o.key, o.check(getattr(self, o.key)))
+        for name in POSTPROCESS_OPTIONS:
+            o = option(name)
+            object.__setattr__(self, o.key, o.check(getattr(self, o.key)))
 
     @property
     def active(self) -> bool:
         """Whether the steps change a mask (top-down pooling always does)."""
-        return self.where == "topdown" or (self.where == "3d" and (self.closing or self.blur or self.dilation))
+        return self.where == "topdown" or (self.where in ("3d", "3d-dense")
+                                           and (self.closing or self.blur or self.dilation))
+
+    def in_cells(self, cell_size: float) -> "Steps":
+        """The step sizes on a map of ``cell_size`` metres (methods.md §2.2). ``3d``: closing and
+        dilation iterations = size / cell size rounded to the nearest whole number, halves up (a
+        relative 1e-9 guards against 0.15 / 0.05 = 2.9999999999999996); sigma = sigma_m / cell size,
+        not rounded. ``3d-dense``, ``topdown``: the fixed cells. Switched-off steps have size 0."""
+        if self.where == "3d":
+            kc, sigma, kd = _whole(self.closing_m / cell_size), self.sigma_m / cell_size, _whole(
+                self.dilation_m / cell_size)
+        else:
+            kc, sigma, kd = self.closing_iterations, self.sigma, self.dilation_iterations
+        sigma = float(sigma) if self.blur else 0.0
+        return Steps(closing=int(kc) if self.closing else 0, sigma=sigma,
+                     radius=int(self.truncate * sigma + 0.5) if self.blur else 0,  # scipy's kernel radius
+                     threshold=self.threshold, dilation=int(kd) if self.dilation else 0)
 
     def to_dict(self) -> dict:
-        """The switches (the step sizes are fixed)."""
-        return {o.key: getattr(self, o.key) for o in OPTIONS if o.name.startswith(PP)}
+        """The options (switches and sizes in metres; the fixed sizes in cells are not options)."""
+        return {option(name).key: getattr(self, option(name).key) for name in POSTPROCESS_OPTIONS}
+
+
+def _whole(cells: float) -> int:
+    """``cells`` rounded to the nearest whole number, halves up, with a 1e-9 relative guard."""
+    return int(math.floor(cells * (1 + 1e-9) + 0.5))
+
+
+@dataclass(frozen=True)
+class Steps:
+    """Post-processing step sizes in cells of one map (:meth:`PostProcess.in_cells`): closing and
+    dilation iterations, the blur's sigma and kernel radius (0: that step is off), and whether the
+    blurred mask is thresholded at 0.5 (else > 0)."""
+
+    closing: int
+    sigma: float
+    radius: int
+    threshold: bool
+    dilation: int
+
+    @property
+    def reach(self) -> int:
+        """How far (cells, Chebyshev) from the mask a voxel can matter: closing looks one cell past
+        its iterations, the normalised blur reads a kernel radius around each voxel it writes,
+        dilation grows the result."""
+        return (self.closing + 1 if self.closing else 0) + 2 * self.radius + self.dilation
 
 
 @dataclass(frozen=True)
@@ -153,5 +201,5 @@ def query_schema() -> dict:
             "truth": [o.to_dict() for o in TRUTH_OPTIONS]}
 
 
-__all__ = ["DEFAULT_MODE", "Option", "OPTIONS", "TRUTH_OPTIONS", "PostProcess", "QueryParams", "option",
+__all__ = ["DEFAULT_MODE", "Option", "OPTIONS", "TRUTH_OPTIONS", "PostProcess", "QueryParams", "Steps", "option",
            "query_schema"]
