@@ -327,7 +327,7 @@ def _pass_orders(slot: np.ndarray, pos: np.ndarray, k: int, p: int) -> np.ndarra
     for a in range(3):
         table = np.zeros(k * p * p, dtype=bool)
         table[_row_keys(slot, pos, a, p)] = True
-        fill[a] = table.reshape(k, -1).sum(axis=1)
+        fill[a] = np.count_nonzero(table.reshape(k, -1), axis=1)
     order = np.argsort(fill.T, axis=1, kind="stable")
     return _perm_index(order)
 
@@ -361,7 +361,7 @@ def _blur_rows(slot, pos, vals, axis, k, *, sigma, truncate, p, b, radius):
     u, w = [a for a in range(3) if a != axis]
     _, ukey, rows = _rows(slot, pos, vals, axis, k, p)
     rows = ndimage.gaussian_filter1d(rows, sigma, axis=1, mode="constant", truncate=truncate)[:, radius:radius + b]
-    ri, ci = np.nonzero(rows.any(axis=2))
+    ri, ci = np.nonzero(rows[:, :, 1])  # the occupied channel: non-zero wherever the mask's is
     key = ukey[ri]
     out = np.empty((len(ri), 3), dtype=np.int64)
     out[:, axis] = ci + radius
