@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from backend import LatentMap, MapMeta
+from backend import LatentMap
 from backend.errors import LSMError
 from backend.evaluation import make_options
 from backend.query import PostProcess, QueryParams, postprocess, query_schema, run_query
