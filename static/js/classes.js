@@ -18,8 +18,12 @@ let table = null, sort = { key: "f1", asc: false }, timer = null, loadId = 0;
 
 export async function loadClasses() {
   clearTimeout(timer);
-  if (!UI.lastQuery) return;
   const id = ++loadId;
+  if (!UI.lastQuery) {  // no query (e.g. back from following a presenter): no table
+    table = null; $("#classes-sub").textContent = ""; $("#classes-progress").classList.add("hidden");
+    $("#classes-table thead").innerHTML = ""; $("#classes-table tbody").innerHTML = "";
+    return;
+  }
   let r;
   try { r = await api("GET", "/api/classes"); } catch (e) { $("#classes-sub").textContent = e.message; return; }
   if (id !== loadId) return;

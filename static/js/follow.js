@@ -12,7 +12,9 @@ import { UI, adoptParams, emit, updateHash } from "./store.js";
 import { showValues } from "./query.js";
 import { renderCut, showPickers } from "./view.js";
 import { renderLegend } from "./legend.js";
-import { $, $$, esc, toast } from "./util.js";
+import { loadPanels } from "./plots.js";
+import { loadClasses } from "./classes.js";
+import { $, $$, debounce, esc, toast } from "./util.js";
 
 /** Disable (or re-enable) every control outside the read-only-safe ones (.ro-ok, data-ro-ok). */
 function setReadOnly(on) {
@@ -32,34 +34,53 @@ function showBanner() {
   $("#follow-btn").classList.toggle("on", !!f);
 }
 
-const presenterOf = (d) => {
-  const p = d && (d.presenter !== undefined ? d.presenter : d.following);
-  return p && typeof p === "object" ? p.id : p || null;
-};
+let syncing = false, again = false, stopping = false, shownEvents = 0;
 
-let syncing = false, again = false;
+/** Show a query summary (GET /api/query, or a `query` event): params, maps, metrics, legend. */
+function showSummary(q) {
+  adoptParams(q.query, q.query && q.query.gt);
+  if (q.main_id && UI.mapsById[q.main_id]) UI.mainId = q.main_id;
+  UI.compareId = q.compare_id && UI.mapsById[q.compare_id] ? q.compare_id : null;
+  showValues(); showPickers();
+  emit("result", { result: q, legend: false, moved: true });  // the charts follow shortly (below)
+  renderLegend(q.legend || null);
+  updateHash();
+  chartsSoon();
+}
 
-/** Re-read the state the server shows this tab (the presenter's while following) and redraw. */
+/** The presenter's charts and per-class table, once a burst of events (a dragged slider) settles. */
+const chartsSoon = debounce(() => { loadPanels(); loadClasses(); }, 200);
+
+/** What a summary does not carry (height cut, camera, the presenter's label), read now and then. */
+const refreshSession = debounce(async () => {
+  try {
+    const [sess, list] = await Promise.all([api("GET", "/api/session"),
+      UI.following ? api("GET", "/api/sessions").catch(() => null) : null]);
+    applySession(sess, list);
+    updateHash();
+  } catch (e) { /* the next event tries again */ }
+}, 300);
+
+function applySession(sess, list) {
+  if (UI.following && list) {
+    const p = (list.sessions || []).find((s) => s.id === UI.following.id);
+    if (p && p.label) UI.following.label = p.label;
+    showBanner();
+  }
+  if (sess.camera) UI.camera = sess.camera;
+  if (sess.cut) renderCut(sess.cut);
+}
+
+/** Re-read the whole state the server shows this tab (the presenter's while following) and redraw. */
 export async function syncFromServer() {
   if (syncing) { again = true; return; }
   syncing = true;
+  const mark = shownEvents;
   try {
     const [sess, q, list] = await Promise.all([api("GET", "/api/session"), api("GET", "/api/query"),
       UI.following ? api("GET", "/api/sessions").catch(() => null) : null]);
-    if (UI.following && list) {
-      const p = (list.sessions || []).find((s) => s.id === UI.following.id);
-      if (p && p.label) UI.following.label = p.label;
-      showBanner();
-    }
-    adoptParams(sess.query, sess.gt);
-    if (sess.main_id && UI.mapsById[sess.main_id]) UI.mainId = sess.main_id;
-    UI.compareId = sess.compare_id && UI.mapsById[sess.compare_id] ? sess.compare_id : null;
-    if (sess.camera) UI.camera = sess.camera;
-    showValues(); showPickers();
-    if (sess.cut) renderCut(sess.cut);
-    emit("result", { result: q, legend: false });
-    renderLegend(q.legend || null);
-    updateHash();
+    applySession(sess, list);
+    if (mark === shownEvents) showSummary(q);  // else a newer `query` event is already shown
   } catch (e) { toast("Could not read the session: " + e.message); }
   finally {
     syncing = false;
@@ -74,14 +95,16 @@ export async function startFollowing(id, label) {
   catch (e) { toast("Could not follow that session: " + e.message); return; }
   UI.following = { id, label: label || id };
   setReadOnly(true); showBanner();
-  emit("follow", UI.following);
+ 
   await syncFromServer();
 }
 
 /** Stop following: the tab shows its own session again. */
 export async function stopFollowing() {
+  stopping = true;
   try { await api("POST", "/api/session/follow", { presenter: null }); }
   catch (e) { toast(e.message); return; }
+  finally { stopping = false; }
   leave();
   await syncFromServer();
 }
@@ -89,19 +112,30 @@ export async function stopFollowing() {
 function leave() {
   UI.following = null;
   setReadOnly(false); showBanner();
-  emit("follow", null);
 }
 
-/** A `query` event: while following it is the presenter's, so redraw from the server. */
-export function onQueryEvent() { if (UI.following) syncFromServer(); }
+/** A `query` event: while following it is the presenter's summary; show it at once. */
+export function onQueryEvent(d) {
+  if (!UI.following) return;
+  if (!d || !d.slots) { syncFromServer(); return; }
+  shownEvents += 1;
+  showSummary(d);
+  refreshSession();
+}
 
-/** A `follow` event: the server changed what this session follows (e.g. the presenter closed). */
+/** A `follow` event {following, label}: the server changed what this session follows (the
+ * presenter's session ended, or the presenter itself started following someone). Events that
+ * only count a session's followers carry no `following` and change nothing here. */
 export function onFollowEvent(d) {
-  const p = presenterOf(d);
-  if (!p && UI.following) { toast("Stopped following: the presenter's session ended"); leave(); syncFromServer(); }
-  else if (p && (!UI.following || UI.following.id !== p)) {
-    UI.following = { id: p, label: (d && d.label) || p }; setReadOnly(true); showBanner(); syncFromServer();
-  }
+  if (!d || !("following" in d)) return;
+  const p = d.following || null;
+  if (!p && UI.following) {
+    if (stopping) return;  // our own "stop": stopFollowing finishes it
+    toast("Stopped following: the presenter's session ended"); leave(); syncFromServer();
+  } else if (p && (!UI.following || UI.following.id !== p)) {
+    UI.following = { id: p, label: d.label || p }; setReadOnly(true); showBanner();
+    syncFromServer();
+  } else if (p && d.label) { UI.following.label = d.label; showBanner(); }
 }
 
 async function openMenu() {
@@ -111,11 +145,13 @@ async function openMenu() {
   let list;
   try { list = (await api("GET", "/api/sessions")).sessions || []; }
   catch (e) { menu.innerHTML = `<div class="hint">${esc(e.message)}</div>`; return; }
-  const others = list.filter((s) => s.id !== SID);
+  // tabs with an open 3D view first (a closed tab's session lingers until its idle timeout)
+  const others = list.filter((s) => s.id !== SID)
+    .sort((a, b) => ((b.viewer_clients > 0) - (a.viewer_clients > 0)) || (a.idle_s - b.idle_s));
   let html = others.length ? "" : '<div class="hint">No other open tab to follow.</div>';
   for (const s of others) {
     html += `<button type="button" role="menuitem" data-sid="${esc(s.id)}" title="session ${esc(s.id)}">
-      <b>${esc(s.label || s.id)}</b><span class="sub">${s.viewer_clients || 0} view(s) · idle ${Math.round(s.idle_s || 0)} s</span></button>`;
+      <b>${esc(s.label || s.id)}</b><span class="sub">${s.viewer_clients ? `${s.viewer_clients} open view(s)` : "no open view"} · idle ${Math.round(s.idle_s || 0)} s</span></button>`;
   }
   if (UI.following) html += '<button type="button" role="menuitem" data-stop="1"><b>stop following</b></button>';
   menu.innerHTML = html;
