@@ -7,7 +7,7 @@ import { $, $$, toast, busy } from "./util.js";
 const FILES = { png: "view.png", ply: "voxels.ply", csv: "metrics.csv", json: "metrics.json" };
 
 /** Download one export of this tab's session (the server renders this tab's view and numbers). */
-export async function doExport(kind) {
+async function doExport(kind) {
   let url = `/api/export/${FILES[kind]}`;
   if (kind === "png") {
     const f = $("#viewer");

@@ -72,7 +72,7 @@ function applySession(sess, list) {
 }
 
 /** Re-read the whole state the server shows this tab (the presenter's while following) and redraw. */
-export async function syncFromServer() {
+async function syncFromServer() {
   if (syncing) { again = true; return; }
   syncing = true;
   const mark = shownEvents;
@@ -100,7 +100,7 @@ export async function startFollowing(id, label) {
 }
 
 /** Stop following: the tab shows its own session again. */
-export async function stopFollowing() {
+async function stopFollowing() {
   stopping = true;
   try { await api("POST", "/api/session/follow", { presenter: null }); }
   catch (e) { toast(e.message); return; }

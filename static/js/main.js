@@ -55,7 +55,7 @@ async function init() {
     schema = sch;
     UI.schema = schema;
     UI.labels = labels.labels;
-    UI.maps = maps.maps; UI.maps.forEach((m) => (UI.mapsById[m.id] = m));
+    for (const m of maps.maps) UI.mapsById[m.id] = m;
     if (sess && sess.colour_by) UI.colourBy = sess.colour_by;
     fillPickers(maps);
     showStatus(status);

@@ -12,7 +12,7 @@ name when it differs from its default, gt / gtl / void (ground truth), col (colo
 
 export const UI = {
   schema: null,               // GET /api/schema: {query: {default_mode, modes, options, truth}, colour_modes, cut_modes}
-  maps: [], mapsById: {}, labels: [],
+  mapsById: {}, labels: [],
   mainId: null, compareId: null,
   text: "", mode: null, values: {},
   colourBy: "match",          // the colour mode the server last reported
@@ -52,7 +52,7 @@ export function resetToDefaults() {
 }
 
 /** The value of a dotted name inside a nested dict ("postprocess.closing" -> d.postprocess.closing). */
-export function getPath(d, name) {
+function getPath(d, name) {
   let v = d;
   for (const k of name.split(".")) { if (v == null || typeof v !== "object") return undefined; v = v[k]; }
   return v;
@@ -131,10 +131,10 @@ const same = (a, b) => JSON.stringify(a) === JSON.stringify(b);
 const TRUTH_KEYS = { "gt.mode": "gt", "gt.labels": "gtl", "gt.include_void": "void" };
 const linkKey = (name) => TRUTH_KEYS[name] || name;
 
-export function camToString(c) {
+function camToString(c) {
   return [...c.position, ...c.look_at, ...c.up].map((v) => Number(Number(v).toFixed(3))).join(",");
 }
-export function camFromString(s) {
+function camFromString(s) {
   const v = String(s).split(",").map(Number);
   if (v.length !== 9 || v.some((x) => !Number.isFinite(x))) return null;
   return { position: v.slice(0, 3), look_at: v.slice(3, 6), up: v.slice(6, 9) };
