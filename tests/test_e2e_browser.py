@@ -56,6 +56,11 @@ def test_page_loads_with_widgets_from_the_schema(page, dash, schema):
             assert shown == (o["name"] in m["options"]), (m["name"], o["name"], shown)
         assert page.inner_text("#mode-hint") == m["help"]
     assert page.eval_on_selector_all("#colour-by button", "els => els.map(e => e.dataset.v)") == schema["colour_modes"]
+    # the page's colours are the one palette of app/viewer/colours.py
+    names = {"match": C.MATCH, "non-match": C.NON_MATCH, "tp": C.TP, "fp": C.FP, "fn": C.FN, "tn": C.TN}
+    css = page.evaluate("names => Object.fromEntries(names.map(k => [k, getComputedStyle(document.documentElement)"
+                        ".getPropertyValue('--' + k).trim()]))", list(names))
+    assert css == {k: C.hex_of(v) for k, v in names.items()}
     assert page.eval_on_selector_all("#cut-mode option", "els => els.map(e => e.value)") == schema["cut_modes"]
 
 

@@ -17,7 +17,7 @@ import { refreshEval } from "./distinctness.js";
 import { renderPick, renderSelection } from "./voxels.js";
 import { bindExports } from "./exports.js";
 import { bindFollow, onFollowEvent, onQueryEvent, startFollowing } from "./follow.js";
-import { $, toast } from "./util.js";
+import { $, toast, usePalette } from "./util.js";
 
 // ------------------------------------------------------------------------------------------ wiring
 on("result", ({ result, legend, moved }) => {
@@ -54,6 +54,7 @@ async function init() {
       api("GET", "/api/session").catch(() => null)]);
     schema = sch;
     UI.schema = schema;
+    if (schema && schema.palette) usePalette(schema.palette);
     UI.labels = labels.labels;
     for (const m of maps.maps) UI.mapsById[m.id] = m;
     if (sess && sess.colour_by) UI.colourBy = sess.colour_by;

@@ -57,10 +57,10 @@ function renderMetrics(r) {
       <div class="m" title="IoU = TP / (TP + FP + FN)"><div class="v" data-metric="iou">${fmt(m.iou)}</div><div class="l">IoU</div></div>
     </div>
     <div class="counts">
-      <div title="True positives: matched voxels whose ground truth is positive (voxel count)"><span class="sw" style="background:#2ca02c"></span> TP<b>${fmtInt(m.tp)}</b></div>
-      <div title="False positives: matched voxels whose ground truth is negative (voxel count)"><span class="sw" style="background:#d62728"></span> FP<b>${fmtInt(m.fp)}</b></div>
-      <div title="False negatives: ground-truth voxels not matched (voxel count)"><span class="sw" style="background:#9467bd"></span> FN<b>${fmtInt(m.fn)}</b></div>
-      <div title="True negatives: evaluated voxels neither matched nor positive (voxel count; used by no headline metric)"><span class="sw" style="background:#d3d3d3"></span> TN<b>${fmtInt(m.tn)}</b></div>
+      <div title="True positives: matched voxels whose ground truth is positive (voxel count)"><span class="sw" style="background:var(--tp)"></span> TP<b>${fmtInt(m.tp)}</b></div>
+      <div title="False positives: matched voxels whose ground truth is negative (voxel count)"><span class="sw" style="background:var(--fp)"></span> FP<b>${fmtInt(m.fp)}</b></div>
+      <div title="False negatives: ground-truth voxels not matched (voxel count)"><span class="sw" style="background:var(--fn)"></span> FN<b>${fmtInt(m.fn)}</b></div>
+      <div title="True negatives: evaluated voxels neither matched nor positive (voxel count; used by no headline metric)"><span class="sw" style="background:var(--tn)"></span> TN<b>${fmtInt(m.tn)}</b></div>
     </div>
     <div class="gt" title="Void and unlabeled voxels are excluded unless 'include void' is on">GT: ${esc((s.gt_labels || []).map(readable).join(", "))} · ${fmtInt(s.n_matches)} matched voxels</div>`;
   }

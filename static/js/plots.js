@@ -3,11 +3,10 @@ split GT+ / GT-; the PNG/SVG buttons of every chart and the plot style the other
 
 import { api } from "./api.js";
 import { UI } from "./store.js";
-import { $, $$, debounce, esc, fmt, toast } from "./util.js";
+import { $, $$, colour, debounce, esc, fmt, toast } from "./util.js";
 
 export const PLOT_CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["lasso2d", "select2d", "toImage"] };
 export const FONT = { family: getComputedStyle(document.documentElement).getPropertyValue("--font"), size: 11, color: "#1f2933" };
-const ORANGE = "#ff7f0e", BLUE = "#1f77b4";
 
 export function emptyPlot(id, text) {
   const el = $("#" + id);
@@ -25,6 +24,7 @@ let panelsId = 0;
 /** Fetch and draw the PR curve and the histogram of the current query (main map). */
 export async function loadPanels() {
   if (!window.Plotly) return;
+  const ORANGE = colour("match"), BLUE = colour("non-match");  // the palette, as app.css has it
   const id = ++panelsId;
   if (!UI.lastQuery) { for (const p of ["pr-plot", "hist-plot"]) if ($("#" + p).data) emptyPlot(p, "Run a query first."); return; }
   let p;

@@ -8,6 +8,14 @@ export const fmtInt = (v) => (v === null || v === undefined) ? "–" : Number(v)
 export const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 export const readable = (name) => String(name).replace(/_/g, " ");
 
+/** A palette colour (app.css custom property, e.g. "match" -> --match). */
+export const colour = (name) => getComputedStyle(document.documentElement).getPropertyValue("--" + name).trim();
+
+/** Take the server's palette ({match: "#ff7f0e", non_match: ..., tp: ...}) into the page's colours. */
+export function usePalette(palette) {
+  for (const [k, v] of Object.entries(palette || {})) document.documentElement.style.setProperty("--" + k.replace(/_/g, "-"), v);
+}
+
 export function debounce(fn, ms) {
   let t;
   return (...a) => { clearTimeout(t); t = setTimeout(() => fn(...a), ms); };
