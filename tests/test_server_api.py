@@ -400,6 +400,8 @@ def test_status_maps_labels_schema(client, maps):
     assert sch["query"]["default_mode"] == "segmentation"
     assert sch["colour_modes"] == ["match", "score", "gt", "rgb", "confusion"]
     assert sch["cut_modes"] == ["auto", "none", "height"]
+    assert sch["palette"]["match"] == "#ff7f0e" and sch["palette"]["non_match"] == "#1f77b4"
+    assert sch["palette"]["tp"] == "#2ca02c" and set(sch["palette"]) >= {"fp", "fn", "tn"}
     # the request model is generated from the schema: one field per option, dotted ones nested
     spec = client.get("/openapi.json").json()["components"]["schemas"]
     props = spec["QueryRequest"]["properties"]

@@ -426,6 +426,8 @@ class SchemaResponse(BaseModel):
     query: dict[str, Any] = Field(description="backend.query.query_schema(): modes, options, ground-truth options")
     colour_modes: list[str]
     cut_modes: list[str]
+    palette: dict[str, str] = Field(description="named colours (hex) of app/viewer/colours.py: match, non_match, "
+                                                "tp, fp, fn, tn, ...; the page, viewer, PLY and figures share them")
 
 
 class SessionState(BaseModel):

@@ -30,6 +30,13 @@ def hex_of(rgb: Sequence[int]) -> str:
     return "#%02x%02x%02x" % tuple(int(c) for c in rgb)
 
 
+def palette() -> dict[str, str]:
+    """The named colours as hex, for the page (``GET /api/schema``) and anything else that draws."""
+    names = {"match": MATCH, "non_match": NON_MATCH, "tp": TP, "fp": FP, "fn": FN, "tn": TN,
+             "not_evaluated": NOT_EVALUATED, "highlight": HIGHLIGHT, "selection": SELECTION, "no_rgb": NO_RGB}
+    return {k: hex_of(v) for k, v in names.items()}
+
+
 def _viridis_lut() -> np.ndarray:
     """(256, 3) uint8 viridis, interpolated from plotly's 10 stops."""
     from plotly.colors import sequential

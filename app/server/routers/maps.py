@@ -11,6 +11,7 @@ from backend.query import mode_names, query_schema
 
 from app.services.maps import labels_payload
 from app.services.session import CUT_MODES, check_session_id
+from app.viewer import colours
 from app.viewer.colours import COLOUR_MODES
 
 import app.server.models as M
@@ -55,4 +56,5 @@ def labels(services: ServicesDep):
 @router.get("/schema", response_model=M.SchemaResponse,
             summary="The query schema (modes, options, ground truth), colour modes and height-cut modes")
 def schema():
-    return {"query": query_schema(), "colour_modes": list(COLOUR_MODES), "cut_modes": list(CUT_MODES)}
+    return {"query": query_schema(), "colour_modes": list(COLOUR_MODES), "cut_modes": list(CUT_MODES),
+            "palette": colours.palette()}
