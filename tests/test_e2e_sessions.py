@@ -154,3 +154,20 @@ def test_follower_mirrors_the_presenter_within_a_second(tabs, dash):
     f.wait_for_selector("#follow-banner.hidden", state="attached")
     assert f.is_enabled("#run-btn") and f.is_enabled("#mode")
     assert session(dash, f)["following"] in (None, "")
+
+
+def test_a_new_tab_starts_framed_not_on_the_default_camera(tabs, dash):
+    """A new tab's view is moved to the oblique preset once its browser reports a camera (before that
+    viser cannot move it), so nobody starts on viser's default camera looking at the origin."""
+    a = tabs()
+    s = session(dash, a)
+    b = call(dash, a, "GET", f"/api/maps/{s['main_id']}").json()["bounds"]
+    centre = (np.asarray(b["min"]) + np.asarray(b["max"])) / 2
+    t0, cam = time.time(), None
+    while time.time() - t0 < 15:
+        cam = call(dash, a, "GET", "/api/camera").json()
+        if cam and np.linalg.norm(np.asarray(cam["look_at"]) - centre) < 0.3:
+            break
+        time.sleep(0.2)
+    assert cam is not None and np.linalg.norm(np.asarray(cam["look_at"]) - centre) < 0.3, (cam, centre)
+    assert np.linalg.norm(np.asarray(cam["position"]) - centre) > 1.0  # looking at the map from outside it

@@ -21,6 +21,7 @@ next to the first (a node position, not a copy of its points), so one camera sho
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
 import threading
@@ -409,9 +410,40 @@ class Scene:
             self._apply_camera(client, spec)
             client.flush()
 
-    def _apply_camera(self, client: Any, spec: dict | None) -> None:
+    def _apply_camera(self, client: Any, spec: dict | None, *, retry: bool = True) -> bool:
+        """Move ``client``'s camera to ``spec``. A client that has not reported its camera yet (a tab
+        that just opened) cannot be moved: it is moved on its first camera report instead, so a new
+        tab never stays on viser's default camera."""
         if spec is None:
+            return True
+        if not self._move(client, spec):
+            if retry:
+                self._apply_on_first_report(client)
+            return False
+        return True
+
+    def _apply_on_first_report(self, client: Any) -> None:
+        done = threading.Event()
+
+        def apply() -> None:
+            if done.is_set():
+                return
+            with self._lock:
+                spec = self._camera
+            if self._closed or self._move(client, spec):
+                done.set()
+                with contextlib.suppress(Exception):
+                    client.flush()
+
+        try:
+            client.camera.on_update(lambda _cam: apply())
+        except Exception:  # noqa: BLE001 - the client is gone
             return
+        apply()  # it may have reported between the failed move and the registration
+
+    def _move(self, client: Any, spec: dict | None) -> bool:
+        if spec is None:
+            return True
         if "preset" in spec:
             try:
                 cam = client.camera
@@ -421,12 +453,15 @@ class Scene:
         else:
             pose = spec["pose"]
         try:
+            if not client.camera.update_timestamp:  # the browser has not reported its camera yet
+                return False
             with client.atomic():
                 client.camera.up_direction = pose["up"]
                 client.camera.position = pose["position"]
                 client.camera.look_at = pose["look_at"]
         except (AssertionError, ValueError, RuntimeError):  # camera not reported yet / degenerate / gone
-            pass
+            return False
+        return True
 
     # -------------------------------------------------------------- clients
     def _clients(self) -> list[Any]:
