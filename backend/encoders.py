@@ -222,7 +222,7 @@ _ENC_LOCK = threading.Lock()
 
 
 # The encoder a map's features most likely come from when its files do not say (LSeg maps are
-# 512-d CLIP ViT-B/32, OpenSeg maps 768-d ViT-L/14@336px; formats.md): used by the importers.
+# 512-d CLIP ViT-B/32, OpenSeg maps 768-d ViT-L/14@336px; docs/inputs.md): used by the importers.
 ENCODER_BY_DIM = {512: "clip:ViT-B-32", 768: "clip:ViT-L-14-336"}
 
 

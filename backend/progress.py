@@ -1,4 +1,4 @@
-"""Progress callbacks of long backend work (design.md: long work takes a progress callback).
+"""Progress callbacks of long backend work: every long step takes one.
 
 A ``Progress`` is ``progress(fraction, message)`` or None; returning ``False`` cancels the work,
 which then raises :class:`backend.errors.Cancelled`. The CLI draws a bar (app/progress.py), the

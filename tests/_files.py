@@ -1,4 +1,4 @@
-"""Tiny VLMaps and OpenScene files for the importer tests (the recipes of formats.md §6)."""
+"""Tiny VLMaps and OpenScene files for the importer tests (the recipes of docs/inputs.md §4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""OpenScene importer on tiny files built here (formats.md §3, §6), the safe torch loader, and
+"""OpenScene importer on tiny files built here (docs/inputs.md §3, §4), the safe torch loader, and
 `lsm import openscene`."""
 
 from __future__ import annotations

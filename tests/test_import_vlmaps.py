@@ -1,4 +1,4 @@
-"""VLMaps importer on tiny files built here (formats.md §1-2, §6), and `lsm import vlmaps`."""
+"""VLMaps importer on tiny files built here (docs/inputs.md §1-2, §4), and `lsm import vlmaps`."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def upstream(tmp_path, **changes):
 
 
 def expected_positions(cells: np.ndarray, gs: int = F.GS) -> np.ndarray:
-    """formats.md §1: x = (gs/2 - row + 0.5) cs, y = (gs/2 - col + 0.5) cs, z = (h + 0.5) cs."""
+    """docs/inputs.md §1: x = (gs/2 - row + 0.5) cs, y = (gs/2 - col + 0.5) cs, z = (h + 0.5) cs."""
     return np.stack([(gs / 2 - cells[:, 0] + 0.5) * CS, (gs / 2 - cells[:, 1] + 0.5) * CS,
                      (cells[:, 2] + 0.5) * CS], axis=1)
 

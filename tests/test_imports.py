@@ -1,4 +1,4 @@
-"""The layering of design.md, checked on the source: no import circle, no upward import.
+"""The layering of the project, checked on the source: no import circle, no upward import.
 
 Every ``import`` statement anywhere in a module counts (also inside functions and under
 ``TYPE_CHECKING``): a lazy import that dodges a circle is still a circle in the design.

@@ -1,4 +1,4 @@
-"""One palette for the viewer, the PLY exports, the figures and the page (design.md):
+"""One palette for the viewer, the PLY exports, the figures and the page:
 matches orange (#ff7f0e), non-matches blue (#1f77b4); GT labels in the mpcat40 colours;
 TP green, FP red, FN purple, TN light grey; scores in viridis.
 """
@@ -10,7 +10,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 # ---------------------------------------------------------------------------------------------
-# (design.md: matches orange, non-matches blue, TP green / FP red / FN purple / TN grey)
+# matches orange, non-matches blue, TP green / FP red / FN purple / TN grey (the paper's qualitative figure)
 MATCH = (255, 127, 14)  # #ff7f0e
 NON_MATCH = (31, 119, 180)  # #1f77b4
 TP = (44, 160, 44)  # #2ca02c

@@ -1,6 +1,6 @@
 """Import OpenScene outputs (Matterport regions: ``.pth`` point clouds + per-point features).
 
-See formats.md §3. Points are voxelised at run time: per voxel the mean feature of the points that
+See docs/inputs.md §3. Points are voxelised at run time: per voxel the mean feature of the points that
 have one, the majority label and the mean colour of all its points. Regions of one house share a
 frame and are merged into one map.
 """

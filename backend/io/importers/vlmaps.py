@@ -1,6 +1,6 @@
 """Import VLMaps 3D maps (``vlmaps.h5df``, ``vlmaps_cam.h5df`` and the paper's ``vlmaps-lseg*.h5df``).
 
-See formats.md §1-2. The files do not record the cell size or the encoder; they come in as
+See docs/inputs.md §1-2. The files do not record the cell size or the encoder; they come in as
 arguments. Features are kept exactly as stored (weighted running means, not normalised).
 """
 
@@ -30,7 +30,7 @@ _CAMERA = ("pcd_min", "pcd_max", "cs")
 
 # ---------------------------------------------------------------------------------------- naming
 def label_role(path: str | Path) -> str:
-    """What a file's ``grid_semantic`` holds, judged from its name (formats.md §2).
+    """What a file's ``grid_semantic`` holds, judged from its name (docs/inputs.md §2).
 
     Returns ``"truth"`` for the base files (``vlmaps[-lseg|-openseg].h5df``) and the ``-postprocessed``
     and ``-instances`` files, ``"prediction"`` for ``-predicted*`` and ``-vlmaps-instances`` files, and
