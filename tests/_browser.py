@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
-from _server import CHROMIUM_ARGS, make_room_set, running_dashboard
+from _server import CHROMIUM_ARGS, dash, maps  # noqa: F401 - pytest fixtures, re-exported to the tests
 from app.viewer import colours as C
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -36,18 +36,6 @@ if not os.path.exists(CHROMIUM):  # pragma: no cover
 
 
 # ------------------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="module")
-def maps(tmp_path_factory):
-    return make_room_set(tmp_path_factory.mktemp("maps"))
-
-
-@pytest.fixture(scope="module")
-def dash(maps, tmp_path_factory):
-    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports"),
-                           eval_options={"modes": ("threshold",), "resolutions": (0.2,)}) as d:
-        yield d
-
-
 @pytest.fixture(scope="module")
 def schema(dash):
     r = httpx.get(dash.url + "api/schema", timeout=30)

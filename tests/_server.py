@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import time
 from pathlib import Path
 
+import httpx
 import numpy as np
+import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -111,6 +114,28 @@ def running_dashboard(maps, **kwargs):
         yield dash
     finally:
         dash.stop()
+
+
+# the paper's evaluation restricted to one mode and one coarser cell size, to keep the tests fast
+LIGHT_EVAL = {"modes": ("threshold",), "resolutions": (0.2,)}
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory):
+    """The two room maps of :func:`make_room_set`, made once per test module."""
+    return make_room_set(tmp_path_factory.mktemp("maps"))
+
+
+@pytest.fixture(scope="module")
+def dash(maps, tmp_path_factory):
+    """A running dashboard on :func:`maps`, its encoder loaded (it loads in the background at start-up)."""
+    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports"),
+                           eval_options=LIGHT_EVAL) as d:
+        t0 = time.time()
+        while not httpx.get(d.url + "api/status", timeout=60).json()["ready"]:
+            assert time.time() - t0 < 120, "encoder never became ready"
+            time.sleep(0.2)
+        yield d
 
 
 def session_headers(sid: str | None = None) -> dict:

@@ -105,6 +105,25 @@ def test_two_tabs_at_once_each_see_and_export_their_own_query(tabs, dash, maps, 
         assert np.abs(c1 - c2).max() < 0.05 and 0.7 < n2 / n1 < 1.4, (text, c1, c2, n1, n2)
 
 
+def first_view_showing(pg, ok, *, timeout: float) -> tuple[np.ndarray, float]:
+    """Screenshots of the 3D view back to back (overlays hidden throughout) until ``ok(img)``:
+    the image and the time its screenshot was finished."""
+    from PIL import Image
+
+    pg.evaluate("document.body.classList.add('lsm-shot')")
+    t0 = time.time()
+    try:
+        while True:
+            png = pg.locator("#viewer").screenshot()
+            t = time.time()
+            img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+            if ok(img):
+                return img, t
+            assert t - t0 < timeout, f"the view never showed it: orange {orange_spot(img)}"
+    finally:
+        pg.evaluate("document.body.classList.remove('lsm-shot')")
+
+
 def test_follower_mirrors_the_presenter_within_a_second(tabs, dash):
     p, f = tabs(), tabs()
     submit_query(p, "sofa")
@@ -138,10 +157,11 @@ def test_follower_mirrors_the_presenter_within_a_second(tabs, dash):
                         f"document.querySelector('#n-matches').dataset.n === '{n}'", timeout=5_000, polling=20)
     dt_text = time.time() - t0
     assert f.inner_text("[data-metric=f1]") == p.inner_text("[data-metric=f1]")
-    # its view: the orange moved from the sofa (time: when the screenshot showing it was done)
-    f_img = wait_pixels(f, lambda img: orange_spot(img)[0] > 50 and np.abs(orange_spot(img)[1] - spot).max() > 0.15,
-                        timeout=5, what="follower")
-    dt_pixels = time.time() - t0
+    # its view: the orange moved from the sofa (time: when the first screenshot showing it was done,
+    # screenshots back to back, so the figure is an upper bound of what a person sees)
+    f_img, t_seen = first_view_showing(f, lambda img: orange_spot(img)[0] > 50
+                                       and np.abs(orange_spot(img)[1] - spot).max() > 0.15, timeout=5)
+    dt_pixels = t_seen - t0
     p_img = wait_pixels(p, recoloured(50))  # ... to where the presenter's view shows the bed
     assert np.abs(orange_spot(f_img)[1] - orange_spot(p_img)[1]).max() < 0.05, (orange_spot(f_img), orange_spot(p_img))
     ARTIFACTS.mkdir(exist_ok=True)

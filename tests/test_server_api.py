@@ -20,31 +20,12 @@ import numpy as np
 import pytest
 import websockets.sync.client
 
-from _server import ViewerClient, make_room_set, running_dashboard, session_headers, viser_frame
+from _server import ViewerClient, running_dashboard, session_headers, viser_frame
+from _server import dash, maps  # noqa: F401 - pytest fixtures
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 pytestmark = pytest.mark.timeout(300)
-
-# the paper's evaluation restricted to one mode and one coarser cell size, to keep the test fast
-LIGHT_EVAL = {"modes": ("threshold",), "resolutions": (0.2,)}
-
-
-@pytest.fixture(scope="module")
-def maps(tmp_path_factory):
-    return make_room_set(tmp_path_factory.mktemp("maps"))
-
-
-@pytest.fixture(scope="module")
-def dash(maps, tmp_path_factory):
-    with running_dashboard([maps[0].parent], export_dir=tmp_path_factory.mktemp("exports"),
-                           eval_options=LIGHT_EVAL) as d:
-        with httpx.Client(base_url=d.url, timeout=120) as c:  # the encoder loads in the background at start-up
-            t0 = time.time()
-            while not c.get("/api/status").json()["ready"]:
-                assert time.time() - t0 < 120, "encoder never became ready"
-                time.sleep(0.2)
-        yield d
 
 
 def tab(dash) -> httpx.Client:
