@@ -115,3 +115,70 @@ class Custom:
 
 class MyDict(collections.OrderedDict):
     """An OrderedDict subclass: torch allows OrderedDict itself, never subclasses it was not told about."""
+
+
+# ---------------------------------------------------------------------------------------- hostile files
+# Each builder replaces dataset ``name`` of an existing HDF5 file by one whose bytes live outside
+# the file (issue 12 §1). ``target`` is the file the hostile dataset points at.
+def _replace(path: Path, name: str):
+    h = h5py.File(path, "a")
+    ref = h[name][()] if name in h else None
+    if name in h:
+        del h[name]
+    return h, ref
+
+
+def hostile_external_storage(path: Path, name: str, target: Path | str = "/etc/passwd") -> Path:
+    """``name`` declared with HDF5 external storage in ``target`` (e.g. /etc/passwd or a FIFO)."""
+    h, ref = _replace(path, name)
+    with h:
+        nbytes = ref.nbytes if ref.size else 1
+        h.create_dataset(name, shape=ref.shape, dtype=ref.dtype, external=[(str(target), 0, nbytes)])
+    return path
+
+
+def hostile_external_link(path: Path, name: str) -> Path:
+    """``name`` as an external link to a dataset of another file (written next to ``path``)."""
+    h, ref = _replace(path, name)
+    other = path.with_name(path.name + ".other.h5")
+    with h5py.File(other, "w") as o:
+        o.create_dataset("x", data=ref)
+    with h:
+        h[name] = h5py.ExternalLink(str(other), "/x")
+    return path
+
+
+def hostile_soft_link(path: Path, name: str) -> Path:
+    """``name`` as a soft link (to a dataset stored elsewhere in the same file)."""
+    h, ref = _replace(path, name)
+    with h:
+        h.create_dataset("hidden_" + name, data=ref)
+        h[name] = h5py.SoftLink("/hidden_" + name)
+    return path
+
+
+def hostile_virtual(path: Path, name: str) -> Path:
+    """``name`` as a virtual dataset mapping a dataset of another file."""
+    h, ref = _replace(path, name)
+    other = path.with_name(path.name + ".source.h5")
+    with h5py.File(other, "w") as o:
+        o.create_dataset("x", data=ref)
+    layout = h5py.VirtualLayout(shape=ref.shape, dtype=ref.dtype)
+    layout[...] = h5py.VirtualSource(str(other), "x", shape=ref.shape)
+    with h:
+        h.create_virtual_dataset(name, layout)
+    return path
+
+
+def hostile_huge(path: Path, name: str, shape: tuple, *, compressed: bool = False) -> Path:
+    """``name`` declaring ``shape`` with no data written: a tiny file that claims a huge array
+    (``compressed``: chunked + gzip, i.e. a decompression bomb's declaration)."""
+    h, ref = _replace(path, name)
+    with h:
+        kw = {"chunks": True, "compression": "gzip"} if compressed else {}
+        h.create_dataset(name, shape=shape, dtype=ref.dtype, **kw)
+    return path
+
+
+HOSTILE = {"external": hostile_external_storage, "external_link": hostile_external_link,
+           "soft_link": hostile_soft_link, "virtual": hostile_virtual}

@@ -26,6 +26,7 @@ from ..labels import get_label_set
 from ..latent_map import LatentMap, MapMeta
 from ..progress import Progress, tick
 from .atomic import atomic_path
+from .safety import native_dtype, regular_file, stored_dataset
 
 FORMAT = "lsm-inspector-map"
 FORMAT_VERSION = 1
@@ -112,8 +113,7 @@ def _attr(h, path, name, kind=str, default=None):
 
 
 def _open(path: Path) -> h5py.File:
-    if not path.is_file():
-        raise LSMError("no such file", path=path)
+    regular_file(path)  # before opening: a FIFO would block
     try:
         return h5py.File(path, "r")
     except OSError as e:
@@ -131,11 +131,14 @@ def _check(h: h5py.File, path: Path) -> h5py.Dataset:
     if ver != FORMAT_VERSION:
         raise LSMError(f"format_version {ver} is not supported (expected {FORMAT_VERSION})",
                        path=path, field="format_version")
-    for name in ("indices", "features"):
-        if name not in h or not isinstance(h[name], h5py.Dataset):
+    for name in ("indices", "features", *OPTIONAL):  # every dataset a reader may touch, data or not
+        ds = stored_dataset(h, path, name)
+        if ds is None and name in ("indices", "features"):
             raise LSMError("missing dataset", path=path, field=name)
+        if ds is not None and not isinstance(ds, h5py.Dataset):
+            raise LSMError("is a group; expected a dataset", path=path, field=name)
     fd = h["features"]
-    if fd.ndim != 2 or fd.dtype not in (np.float16, np.float32):
+    if fd.ndim != 2 or native_dtype(fd.dtype) not in (np.float16, np.float32):
         raise LSMError(f"expected float16/float32 (N, D), got {fd.dtype} {fd.shape}", path=path, field="features")
     return fd
 
@@ -169,7 +172,7 @@ def read_header(path: str | Path) -> MapHeader:
                              format_version=int(h.attrs.get("format_version", -1)))
     except LSMError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
         raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
 
 
@@ -190,7 +193,7 @@ def read_label_counts(path: str | Path) -> dict[str, int]:
             ids = ds[()]
     except LSMError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
         raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
     try:
         return get_label_set(label_set).counts(ids)
@@ -209,10 +212,11 @@ def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
     try:
         with h:
             fd = _check(h, path)
-            if mmap and fd.id.get_offset() is not None and fd.chunks is None and fd.compression is None:
+            native = fd.dtype == native_dtype(fd.dtype)
+            if mmap and native and fd.id.get_offset() is not None and fd.chunks is None and fd.compression is None:
                 features = np.memmap(path, dtype=fd.dtype, mode="r", offset=fd.id.get_offset(), shape=fd.shape)
             else:
-                features = np.empty(fd.shape, dtype=fd.dtype)
+                features = np.empty(fd.shape, dtype=native_dtype(fd.dtype))  # big-endian is converted
                 if features.size:
                     fd.read_direct(features)
             arrays = {"indices": h["indices"][()]}
@@ -222,9 +226,10 @@ def read_map(path: str | Path, *, mmap: bool = False) -> LatentMap:
             meta = _meta(h, path)
             cell = _attr(h, path, "cell_size", float)
             origin = _attr(h, path, "origin", "vec3")
+        # validated inside the error handling: a damaged file is one line, never a traceback
+        return LatentMap(arrays["indices"], features, cell, origin, arrays.get("labels"), arrays.get("instances"),
+                         arrays.get("rgb"), arrays.get("weights"), meta, path)
     except LSMError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, IndexError, RuntimeError, OverflowError) as e:
         raise LSMError(f"file is corrupt or truncated ({e.__class__.__name__}: {e})", path=path) from None
-    return LatentMap(arrays["indices"], features, cell, origin, arrays.get("labels"), arrays.get("instances"),
-                     arrays.get("rgb"), arrays.get("weights"), meta, path)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..errors import LSMError
+from .safety import regular_file
 
 __all__ = ["safe_torch_load", "allowed_globals"]
 
@@ -88,12 +89,10 @@ def safe_torch_load(path: str | Path) -> Any:
     Returns whatever the file holds (tensors, numpy arrays, tuples, dicts, ...).
 
     Raises:
-        LSMError: the file is missing, truncated or corrupt, or needs a pickle global that is not
+        LSMError: the file is missing or not a regular file, truncated or corrupt, or needs a pickle global that is not
             allow-listed (the message names the global).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise LSMError("no such file", path=path)
+    path = regular_file(path)  # before opening: a FIFO would block
     try:
         with torch.serialization.safe_globals(allowed_globals()), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # e.g. "Detected pickle protocol 4"

@@ -20,6 +20,7 @@ from ...labels import mpcat40
 from ...latent_map import LatentMap, MapMeta
 from ...progress import Progress, tick
 from ...voxels import BLOCK_ROWS, GroupSums, bin_points, majority, mean_rgb
+from ..safety import regular_file
 from ..torchsafe import safe_torch_load
 from .base import Importer, Param, encoder_param, method_param
 
@@ -157,8 +158,7 @@ def _check_feat(feat: np.ndarray | None, path: Path, field: str, expect: str) ->
 
 def _load_npy(region: _Region, path: Path) -> None:
     """Per-point features ``..._openscene_feat_<type>.npy``: (n, D) float16/float32, pickles refused."""
-    if not path.is_file():
-        raise LSMError("no such file", path=path)
+    regular_file(path)  # before opening: a FIFO would block
     try:
         feat = np.load(path, mmap_mode="r", allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:

@@ -19,6 +19,7 @@ from ...errors import LSMError
 from ...labels import mpcat40
 from ...latent_map import LatentMap, MapMeta
 from ...progress import Progress, tick
+from ..safety import native_dtype, regular_file, stored_dataset
 from .base import Importer, Param, encoder_param, method_param
 
 __all__ = ["import_vlmaps", "label_role", "DEFAULT_CELL_SIZE", "IMPORTER"]
@@ -62,8 +63,7 @@ def _err(path: Path, name: str, msg: str) -> LSMError:
 @contextlib.contextmanager
 def _open(path: Path) -> Iterator[h5py.File]:
     """Open an HDF5 file read-only; damaged files and read errors become LSMError."""
-    if not path.is_file():
-        raise LSMError("no such file", path=path)
+    regular_file(path)  # before opening: a FIFO would block
     try:
         h = h5py.File(path, "r")
     except OSError as e:
@@ -77,17 +77,19 @@ def _open(path: Path) -> Iterator[h5py.File]:
 
 
 def _read(h: h5py.File, path: Path, name: str, *, kind: str, shape: tuple, expect: str,
-          required: bool = True) -> np.ndarray | None:
+          required: bool = True, factor: float = 1.0) -> np.ndarray | None:
     """Read dataset ``name`` after checking its dtype kind and shape.
 
     ``kind`` is "float", "int" or "number"; ``shape`` holds ints or None (any size); a trailing
     column of 1 is accepted and dropped for 1-D expectations (VLMaps stores (N, 1) columns).
+    The dataset must be stored in the file and its declared size affordable (``factor``: bytes the
+    caller derives per byte read); see :mod:`backend.io.safety`. Big-endian data is converted.
     """
-    if name not in h:
+    ds = stored_dataset(h, path, name, field=f"dataset '{name}'", factor=factor)
+    if ds is None:
         if required:
             raise _err(path, name, f"missing; expected {expect} (is this a VLMaps map file?)")
         return None
-    ds = h[name]
     if not isinstance(ds, h5py.Dataset):
         raise _err(path, name, f"is a group, expected a dataset {expect}")
     dt = ds.dtype
@@ -103,6 +105,8 @@ def _read(h: h5py.File, path: Path, name: str, *, kind: str, shape: tuple, expec
     if len(dims) != len(shape) or any(s is not None and s != d for s, d in zip(shape, dims)):
         raise _err(path, name, f"expected {expect}, {got}")
     a = ds[()]
+    if a.dtype != native_dtype(a.dtype):
+        a = a.astype(native_dtype(a.dtype))
     return a.reshape(dims) if a.shape != dims else a
 
 
@@ -145,7 +149,7 @@ def _read_grid(h: h5py.File, path: Path, n: int) -> _Grid:
     """Voxel positions of a file, from occupied_ids, checked against grid_pos (plain or shifted)."""
     pos = _read(h, path, "grid_pos", kind="int", shape=(n, 3), expect=f"int32 (N={n}, 3) cell indices")
     occ = _read(h, path, "occupied_ids", kind="int", shape=(None, None, None),
-                expect="int32 (gs, gs, vh) volume of row indices, -1 = empty")
+                expect="int32 (gs, gs, vh) volume of row indices, -1 = empty", factor=4)  # + masks, cell volume
     cells = _cells_from_occupied(path, occ, n)
     pos = pos.astype(np.int64)
     if np.array_equal(pos, cells):
@@ -157,7 +161,7 @@ def _read_grid(h: h5py.File, path: Path, n: int) -> _Grid:
         raise _err(path, "grid_pos", f"disagrees with occupied_ids: row {i} has grid_pos {pos[i].tolist()} "
                                      f"but sits in cell {cells[i].tolist()}; expected equal positions, or "
                                      f"positions shifted so each column's minimum is 0")
-    present = [k for k in _CAMERA if k in h]
+    present = [k for k in _CAMERA if h.get(k, getlink=True) is not None]
     camera = None
     if present:
         if len(present) != len(_CAMERA):
@@ -187,9 +191,10 @@ def _read_labels(h: h5py.File, path: Path, n: int) -> np.ndarray:
 
 def _read_instances(h: h5py.File, path: Path, n: int, notes: list[str]) -> np.ndarray | None:
     """grid_instance (N, 1) int; the base file's (gs*gs, 1) placeholder is ignored."""
-    if "grid_instance" not in h:
+    ds = stored_dataset(h, path, "grid_instance", field="dataset 'grid_instance'")
+    if ds is None:
         return None
-    shape = tuple(h["grid_instance"].shape)
+    shape = tuple(getattr(ds, "shape", ()) or ())
     if shape not in ((n, 1), (n,)):
         notes.append(f"{path.name}: grid_instance {shape} is not per voxel (N = {n}); ignored")
         return None
@@ -321,7 +326,7 @@ def import_vlmaps(features_path: str | Path, gt_path: str | Path | None = None, 
         rgb = _read_rgb(h, fpath, n)
         labels = instances = None
         label_src = None
-        if gpath is None and "grid_semantic" in h:
+        if gpath is None and h.get("grid_semantic", getlink=True) is not None:
             if label_role(fpath) == "truth":
                 labels = _read_labels(h, fpath, n)
                 instances = _read_instances(h, fpath, n, notes)

@@ -1,0 +1,141 @@
+"""What every reader checks before it opens or allocates anything (issue 12 §1-§2).
+
+Files come from other people's pipelines, so a reader accepts only:
+
+- a regular file (``os.stat`` + ``S_ISREG`` before opening: a FIFO is never opened, it would block);
+- HDF5 datasets stored inside the file itself: reached by a hard link (no soft or external link),
+  without external storage (``Dataset.external``), not virtual, with a contiguous, chunked or
+  compact layout. Anything else could make the file serve bytes of another file (``/etc/passwd``)
+  or block on a FIFO;
+- declared sizes that can be paid for: a contiguous uncompressed dataset cannot hold more bytes
+  than the file has, and whatever is decompressed or derived from a dataset must fit the memory
+  budget (env ``LSM_MEMORY_BUDGET`` bytes, default 8 GiB).
+
+Each refusal is one :class:`LSMError` line naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import LSMError
+
+__all__ = ["regular_file", "memory_budget", "check_budget", "stored_dataset", "native_dtype", "DEFAULT_BUDGET"]
+
+DEFAULT_BUDGET = 8 << 30
+_LAYOUTS = {h5py.h5d.CONTIGUOUS: "contiguous", h5py.h5d.CHUNKED: "chunked", h5py.h5d.COMPACT: "compact"}
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def regular_file(path: str | Path, *, field: str | None = None, missing: str = "no such file") -> Path:
+    """``path`` as a Path if it names a regular file (symlinks to one are followed); else LSMError.
+
+    Checked with ``os.stat`` before anything opens the file, so a FIFO or device is never opened.
+    """
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise LSMError(missing, path=path, field=field) from None
+    except OSError as e:
+        raise LSMError(f"cannot be read ({e.strerror or e})", path=path, field=field) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise LSMError(f"is {_kind(st.st_mode)}; expected a regular file", path=path, field=field)
+    return path
+
+
+def memory_budget() -> int:
+    """Bytes a reader may allocate for one file: env ``LSM_MEMORY_BUDGET`` (an integer), default 8 GiB."""
+    raw = os.environ.get("LSM_MEMORY_BUDGET", "").strip()
+    if not raw:
+        return DEFAULT_BUDGET
+    try:
+        v = int(float(raw))
+    except ValueError:
+        raise LSMError(f"expected a number of bytes, got {raw!r}", field="LSM_MEMORY_BUDGET") from None
+    if v <= 0:
+        raise LSMError(f"expected a positive number of bytes, got {raw!r}", field="LSM_MEMORY_BUDGET")
+    return v
+
+
+def _gib(n: int | float) -> str:
+    return f"{n / (1 << 30):.3g} GiB" if n >= (1 << 26) else f"{int(n)} bytes"
+
+
+def check_budget(nbytes: int | float, *, path: str | Path | None, field: str | None, what: str) -> None:
+    """Refuse ``what`` if it needs more than :func:`memory_budget` bytes."""
+    budget = memory_budget()
+    if nbytes > budget:
+        raise LSMError(f"{what} needs {_gib(nbytes)}, more than the memory budget of {_gib(budget)} "
+                       f"(set LSM_MEMORY_BUDGET to raise it)", path=path, field=field)
+
+
+def _declared_bytes(ds: h5py.Dataset) -> int:
+    shape = ds.shape or ()
+    n = 1
+    for s in shape:
+        n *= int(s)
+    return n * int(ds.dtype.itemsize)
+
+
+def stored_dataset(h: h5py.File | h5py.Group, path: str | Path, name: str, *, field: str | None = None,
+                   factor: float = 1.0):
+    """The object at ``h[name]`` after checking it is stored inside the file; None if there is no link.
+
+    Refuses soft and external links; for datasets also external storage, virtual datasets, layouts
+    other than contiguous/chunked/compact, and declared sizes the file or the memory budget cannot
+    back (``factor``: bytes the caller derives per byte read, e.g. 3 for a volume it indexes).
+    Groups are returned unchecked beyond their link (the caller says what it expected).
+    """
+    fld = field or name
+    link = h.get(name, getlink=True)
+    if link is None:
+        return None
+    if isinstance(link, h5py.SoftLink):
+        raise LSMError(f"is a soft link to {link.path!r}; expected a dataset stored in this file",
+                       path=path, field=fld)
+    if isinstance(link, h5py.ExternalLink):
+        raise LSMError(f"is an external link to {link.filename!r}; expected a dataset stored in this file "
+                       f"(links to other files are never followed)", path=path, field=fld)
+    if not isinstance(link, h5py.HardLink):
+        raise LSMError(f"is a {type(link).__name__}; expected a dataset stored in this file", path=path, field=fld)
+    obj = h[name]
+    if not isinstance(obj, h5py.Dataset):
+        return obj
+    if obj.is_virtual:
+        raise LSMError("is a virtual dataset (its data lives in other files); expected a dataset stored in "
+                       "this file", path=path, field=fld)
+    if obj.external:
+        raise LSMError(f"has external storage in {str(obj.external[0][0])!r}; expected a dataset stored in "
+                       f"this file (external storage is never read)", path=path, field=fld)
+    layout = obj.id.get_create_plist().get_layout()
+    if layout not in _LAYOUTS:
+        raise LSMError(f"has an unsupported storage layout ({layout}); expected contiguous or chunked",
+                       path=path, field=fld)
+    nbytes = _declared_bytes(obj)
+    if _LAYOUTS[layout] == "contiguous" and not obj.compression:
+        size = os.stat(path).st_size
+        if nbytes > size:
+            raise LSMError(f"declares {obj.dtype} {tuple(obj.shape)} ({_gib(nbytes)}) but the file holds only "
+                           f"{_gib(size)}; truncated or forged", path=path, field=fld)
+    check_budget(nbytes * max(1.0, factor), path=path, field=fld,
+                 what=f"{obj.dtype} {tuple(obj.shape)}")
+    return obj
+
+
+def native_dtype(dt: np.dtype) -> np.dtype:
+    """``dt`` in the machine's byte order (big-endian data is converted on read, not refused)."""
+    return np.dtype(dt).newbyteorder("=")

@@ -1,0 +1,221 @@
+"""Hostile files through every reader (issue 12 §1-§3): one LSMError line, never a traceback, a hang
+or bytes from outside the file."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import threading
+
+import h5py
+import numpy as np
+import pytest
+
+from app.cli import main
+from backend import LatentMap, LSMError, MapMeta
+from backend.io import read_header, read_map, write_map
+from backend.io.importers.vlmaps import import_vlmaps
+from backend.io.safety import memory_budget, regular_file
+
+try:
+    from tests import _files as F
+except ImportError:  # tests/ on sys.path instead of the repo root
+    import _files as F
+
+TIMEOUT = 30.0
+
+
+def within(fn, timeout: float = TIMEOUT):
+    """Run ``fn()`` in a daemon thread; fail (instead of hanging the run) if it takes longer than ``timeout``.
+    Returns ``(result, exception)``."""
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed back to the test
+            out["error"] = e
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert not t.is_alive(), f"still running after {timeout} s (blocked on a FIFO?)"
+    return out.get("value"), out.get("error")
+
+
+def refused(fn, *needles: str) -> LSMError:
+    """``fn()`` raises an LSMError whose one-line message contains every needle."""
+    _, e = within(fn)
+    assert isinstance(e, LSMError), f"expected an LSMError, got {e!r}"
+    msg = str(e)
+    assert len(msg.splitlines()) == 1, msg
+    for needle in needles:
+        assert needle in msg, msg
+    return e
+
+
+def cli_refused(path, capsys, *needles: str) -> None:
+    code, e = within(lambda: main(["info", str(path)]))
+    assert e is None, repr(e)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, err
+
+
+def native_map(tmp_path, name="m.lsm.h5", n=20, d=8):
+    rng = np.random.default_rng(0)
+    idx = np.stack([np.arange(n), np.zeros(n, int), np.zeros(n, int)], 1)
+    m = LatentMap(idx, rng.standard_normal((n, d)).astype(np.float32), 0.05, labels=rng.integers(0, 40, n),
+                  rgb=rng.integers(0, 256, (n, 3)), weights=np.ones(n), meta=MapMeta(method="t", encoder="e"))
+    return write_map(m, tmp_path / name)
+
+
+def vlmaps_file(tmp_path):
+    return F.write_h5(tmp_path / "scene7" / "vlmap" / "vlmaps.h5df", F.vlmaps_arrays())
+
+
+SECRET = F.Path("/etc/passwd") if os.path.isfile("/etc/passwd") else None
+
+
+def _target(tmp_path):
+    if SECRET is not None:
+        return SECRET
+    p = tmp_path / "secret.txt"
+    p.write_bytes(b"root:x:0:0:secret\n" * 100)
+    return p
+
+
+# ---------------------------------------------------------------------------------------- §1 native
+KINDS = {"external": "external storage", "external_link": "external link", "soft_link": "soft link",
+         "virtual": "virtual dataset"}
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+@pytest.mark.parametrize("name", ["rgb", "features", "indices", "labels"])
+def test_native_datasets_must_be_stored_in_the_file(tmp_path, capsys, kind, name):
+    p = native_map(tmp_path)
+    if kind == "external":
+        F.hostile_external_storage(p, name, _target(tmp_path))
+    else:
+        F.HOSTILE[kind](p, name)
+    for fn in (lambda: read_map(p), lambda: read_map(p, mmap=True), lambda: read_header(p)):
+        refused(fn, str(p), name, KINDS[kind])
+    cli_refused(p, capsys, KINDS[kind], name)
+
+
+def test_external_storage_in_a_fifo_never_blocks(tmp_path, capsys):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    p = F.hostile_external_storage(native_map(tmp_path), "rgb", fifo)
+    refused(lambda: read_map(p), "rgb", "external storage")
+    refused(lambda: read_header(p), "rgb", "external storage")
+    cli_refused(p, capsys, "external storage")
+
+
+@pytest.mark.parametrize("reader", ["read_map", "read_header", "cli", "vlmaps"])
+def test_a_fifo_path_is_never_opened(tmp_path, capsys, reader):
+    fifo = tmp_path / ("m.lsm.h5" if reader != "vlmaps" else "vlmaps.h5df")
+    os.mkfifo(fifo)
+    if reader == "cli":
+        cli_refused(fifo, capsys, "FIFO", "expected a regular file")
+        return
+    fn = {"read_map": read_map, "read_header": read_header, "vlmaps": import_vlmaps}[reader]
+    refused(lambda: fn(fifo), str(fifo), "FIFO", "expected a regular file")
+
+
+def test_directory_and_missing_paths(tmp_path):
+    refused(lambda: read_map(tmp_path), "a directory")
+    refused(lambda: read_map(tmp_path / "nope.lsm.h5"), "no such file")
+    assert regular_file(native_map(tmp_path)).is_file()
+
+
+def test_a_symlink_to_a_regular_map_is_still_read(tmp_path):
+    p = native_map(tmp_path)
+    link = tmp_path / "link.lsm.h5"
+    link.symlink_to(p)
+    assert read_map(link).n == 20
+
+
+# ---------------------------------------------------------------------------------------- §1 VLMaps
+@pytest.mark.parametrize("kind", list(KINDS))
+@pytest.mark.parametrize("name", ["grid_rgb", "grid_feat", "occupied_ids", "grid_pos"])
+def test_vlmaps_datasets_must_be_stored_in_the_file(tmp_path, kind, name):
+    p = vlmaps_file(tmp_path)
+    if kind == "external":
+        F.hostile_external_storage(p, name, _target(tmp_path))
+    else:
+        F.HOSTILE[kind](p, name)
+    refused(lambda: import_vlmaps(p), str(p), name, KINDS[kind])
+
+
+def test_vlmaps_ground_truth_file_is_checked_too(tmp_path):
+    feat, gt, _ = F.paper_pair(tmp_path)
+    F.hostile_external_link(gt, "grid_semantic")
+    refused(lambda: import_vlmaps(feat, gt), str(gt), "grid_semantic", "external link")
+
+
+def test_vlmaps_external_rgb_is_not_copied_by_the_cli(tmp_path, capsys):
+    p = F.hostile_external_storage(vlmaps_file(tmp_path), "grid_rgb", _target(tmp_path))
+    out = tmp_path / "out.lsm.h5"
+    code, e = within(lambda: main(["import", "vlmaps", str(p), "--out", str(out)]))
+    err = capsys.readouterr().err.strip()
+    assert e is None and code == 2 and "external storage" in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------- §2 declared sizes
+@pytest.mark.parametrize("name,shape", [("features", (10**9, 512)), ("indices", (10**10, 3)), ("rgb", (10**9, 3))])
+def test_contiguous_dataset_larger_than_the_file(tmp_path, capsys, name, shape):
+    p = F.hostile_huge(native_map(tmp_path), name, shape)
+    assert p.stat().st_size < 100_000
+    refused(lambda: read_map(p), name, "but the file holds only")
+    cli_refused(p, capsys, name, "but the file holds only")
+
+
+@pytest.mark.parametrize("name,shape", [("features", (10**8, 512)), ("labels", (10**11,))])
+def test_compressed_declaration_beyond_the_budget(tmp_path, name, shape):
+    p = F.hostile_huge(native_map(tmp_path), name, shape, compressed=True)
+    assert p.stat().st_size < 100_000
+    refused(lambda: read_map(p), name, "memory budget")
+    refused(lambda: read_header(p), name, "memory budget")
+
+
+def test_budget_comes_from_the_environment(tmp_path, monkeypatch):
+    p = native_map(tmp_path)
+    monkeypatch.setenv("LSM_MEMORY_BUDGET", "100")
+    assert memory_budget() == 100
+    refused(lambda: read_map(p), "indices", "memory budget of 100 bytes", "LSM_MEMORY_BUDGET")
+    monkeypatch.setenv("LSM_MEMORY_BUDGET", "lots")
+    refused(lambda: read_map(p), "LSM_MEMORY_BUDGET")
+    monkeypatch.delenv("LSM_MEMORY_BUDGET")
+    assert memory_budget() == 8 << 30 and read_map(p).n == 20
+
+
+def test_legal_compressed_map_is_read(tmp_path):
+    p = native_map(tmp_path)
+    with h5py.File(p, "a") as h:
+        f = h["features"][()]
+        del h["features"]
+        h.create_dataset("features", data=f, chunks=True, compression="gzip")
+    assert np.array_equal(read_map(p).features, f)
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_vlmaps_huge_occupied_ids(tmp_path, compressed):
+    p = F.hostile_huge(vlmaps_file(tmp_path), "occupied_ids", (100_000, 100_000, 100), compressed=compressed)
+    assert p.stat().st_size < 200_000
+    refused(lambda: import_vlmaps(p), "occupied_ids", "memory budget" if compressed else "the file holds only")
+
+
+def test_vlmaps_occupied_ids_bomb_under_a_small_budget(tmp_path, monkeypatch):
+    p = vlmaps_file(tmp_path)
+    with h5py.File(p, "a") as h:
+        del h["occupied_ids"]
+        occ = np.full((400, 400, 40), -1, np.int32)
+        occ[tuple(F.CELLS.T)] = np.arange(3)
+        h.create_dataset("occupied_ids", data=occ, chunks=True, compression="gzip")
+    assert import_vlmaps(p).n == 3  # legal: 25 MB volume, default budget
+    monkeypatch.setenv("LSM_MEMORY_BUDGET", str(50 << 20))
+    refused(lambda: import_vlmaps(p), "occupied_ids", "memory budget")
