@@ -167,7 +167,8 @@ PER_SESSION = [("GET", "/api/query", None), ("POST", "/api/query", {"text": "sof
                ("GET", "/api/selection", None), ("DELETE", "/api/selection", None), ("GET", "/api/camera", None),
                ("POST", "/api/camera", {"preset": "top"}), ("GET", "/api/export/metrics.csv", None),
                ("POST", "/api/export", {"kind": "csv"}), ("GET", "/api/session", None), ("GET", "/api/sessions", None),
-               ("POST", "/api/session/follow", {"presenter": None}), ("GET", "/api/eval?start=false", None)]
+               ("POST", "/api/session/follow", {"presenter": None}), ("GET", "/api/eval", None),
+               ("POST", "/api/eval", None)]
 
 
 @pytest.mark.parametrize("method,path,body", PER_SESSION, ids=[f"{m} {p}" for m, p, _ in PER_SESSION])
@@ -746,10 +747,11 @@ def test_view_compare(client, dash, maps):
 
 # ------------------------------------------------------------------------------------------ eval
 def test_eval_computed_in_background_and_cached(client, dash, maps):
-    r = client.get("/api/eval?start=false").json()
-    if r["status"] == "idle":
-        assert "not computed" in r["message"]
     r = client.get("/api/eval").json()
+    if r["status"] == "idle":  # a GET only reads: it never starts the evaluation
+        assert "not computed" in r["message"]
+        assert client.get("/api/eval").json()["status"] == "idle"
+    r = client.post("/api/eval").json()
     assert r["status"] in ("running", "done")
     t0 = time.time()
     while r["status"] == "running":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from typing import Sequence
 
 import httpx
 from fastapi import FastAPI
@@ -14,10 +15,16 @@ from app.services import Services
 
 from .errors import install as install_errors
 from .routers import ALL, pages
+from .security import MAX_BODY, Guard
 
 
-def create_app(services: Services, *, title: str = "LSM Inspector") -> FastAPI:
-    """The dashboard app for ``services``: JSON API under /api, the page at /, the viewer under /viewer/."""
+def create_app(services: Services, *, title: str = "LSM Inspector", bind: str = "127.0.0.1", port: int = 0,
+               allow_hosts: Sequence[str] = (), token: str | None = None, max_body: int = MAX_BODY) -> FastAPI:
+    """The dashboard app for ``services``: JSON API under /api, the page at /, the viewer under /viewer/.
+
+    Every request and websocket goes through :class:`app.server.security.Guard` first: Host allow-list
+    for ``bind`` and ``allow_hosts``, same-origin check, ``token`` when given, bodies up to ``max_body``.
+    """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -38,4 +45,5 @@ def create_app(services: Services, *, title: str = "LSM Inspector") -> FastAPI:
     for r in ALL:
         app.include_router(r)
     app.mount("/static", StaticFiles(directory=str(pages.STATIC)), name="static")
+    app.add_middleware(Guard, bind=bind, port=port, allow_hosts=allow_hosts, token=token, max_body=max_body)
     return app

@@ -16,6 +16,7 @@ from app.services import Services
 from app.viewer import Viewer
 
 from .main import create_app
+from .security import MAX_BODY, WILDCARD, is_loopback, new_token
 
 WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
 
@@ -46,7 +47,17 @@ class Dashboard:
     def __init__(self, maps: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8000,
                  encoder: str | None = None, force_encoder: bool = False, eval_dir: str | Path | None = None,
                  export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0,
-                 eval_options: dict | None = None, session_timeout: float = 1800.0, max_sessions: int = 64) -> None:
+                 eval_options: dict | None = None, session_timeout: float = 1800.0, max_sessions: int = 64,
+                 token: str | None = None, allow_hosts: Sequence[str] = (), max_body: int = MAX_BODY) -> None:
+        """``token``: required of every request (None: none on a loopback ``host``, a generated one,
+        kept in :func:`app.server.security.token_file`, on any other); ``allow_hosts``: extra names the
+        Host header may carry; ``max_body``: the largest request body accepted (bytes)."""
+        if token is not None and len(token) < 8:
+            raise LSMError("the token must have at least 8 characters", field="--token")
+        self.token_path: Path | None = None
+        if token is None and not is_loopback(host):
+            token, self.token_path = new_token()
+        self.token = token
         if port and not port_free(host, port):
             raise LSMError(f"port {port} on {host} is already in use; pass --port with a free port", field="--port")
         self.host, self.port = host, (port or free_port(host))
@@ -59,9 +70,13 @@ class Dashboard:
             self.viewer.stop()
             raise
         self.services.catalogue.start_encoders()  # the slowest part of start-up: begin at once, in the background
-        self.app = create_app(self.services)
+        hosts = list(allow_hosts) + ([socket.gethostname()] if host in WILDCARD else [])
+        self.app = create_app(self.services, bind=host, port=self.port, allow_hosts=hosts, token=token,
+                              max_body=max_body)
+        # no access log with a token: the first request of a browser carries it in its query string
         config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
-                                ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on")
+                                ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on",
+                                access_log=token is None)
         self.server = uvicorn.Server(config)
         # long-lived responses (the page's event stream) end as soon as uvicorn starts shutting down
         self.app.state.closing = lambda: bool(self.server.should_exit)
@@ -69,7 +84,14 @@ class Dashboard:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        host = socket.gethostname() if self.host in WILDCARD else self.host
+        host = f"[{host}]" if ":" in host else host
+        return f"http://{host}:{self.port}/"
+
+    @property
+    def login_url(self) -> str:
+        """The URL to open in a browser: :attr:`url` with the token once (the server then sets a cookie)."""
+        return self.url + (f"?token={self.token}" if self.token else "")
 
     def start(self, *, timeout: float = 30.0) -> "Dashboard":
         self.services.start_background()

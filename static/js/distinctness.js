@@ -12,7 +12,7 @@ let timer = null;
 export async function refreshEval() {
   clearTimeout(timer);
   let r;
-  try { r = await api("GET", "/api/eval"); } catch (e) { $("#eval-sub").textContent = e.message; return; }
+  try { r = await api("POST", "/api/eval"); } catch (e) { $("#eval-sub").textContent = e.message; return; }
   const prog = $("#eval-progress");
   const ids = Object.values(PLACE);
   if (r.status === "running") {

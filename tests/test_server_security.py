@@ -1,0 +1,235 @@
+"""Access control of the dashboard (issue 12 §4) against a real uvicorn server and a real viser viewer.
+
+One dashboard bound to 127.0.0.1 with a token forced (loopback needs none by default) and one extra
+allowed host name: the token guards every route (taken from the app's own route table, so a new
+route is covered without editing this file), the static files, /docs and the viewer's websocket;
+the Host allow-list and the same-origin check come first; no GET writes anything; bodies are capped.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+import time
+
+import httpx
+import pytest
+import websockets.exceptions
+import websockets.sync.client
+from fastapi.routing import APIRoute, APIWebSocketRoute
+from starlette.routing import WebSocketRoute
+
+from _server import LIGHT_EVAL, running_dashboard, session_headers, viser_frame
+from _server import maps  # noqa: F401 - pytest fixture
+
+pytestmark = pytest.mark.timeout(300)
+
+TOKEN = "test-token-" + "0123456789abcdef"
+EXTRA_HOST = "demo.example"
+
+
+@pytest.fixture(scope="module")
+def sdash(maps, tmp_path_factory):
+    exports = tmp_path_factory.mktemp("exports")
+    with running_dashboard([maps[0].parent], export_dir=exports, eval_options=LIGHT_EVAL, token=TOKEN,
+                           allow_hosts=[EXTRA_HOST]) as d:
+        d.export_dir = exports
+        auth = {"Authorization": f"token {TOKEN}"}
+        t0 = time.time()
+        while not httpx.get(d.url + "api/status", headers=auth, timeout=60).json()["ready"]:
+            assert time.time() - t0 < 120, "encoder never became ready"
+            time.sleep(0.2)
+        yield d
+
+
+def authed(d, **kw) -> httpx.Client:
+    return httpx.Client(base_url=d.url, timeout=60, headers={**session_headers(), "Authorization": f"token {TOKEN}"},
+                        **kw)
+
+
+def anon(d) -> httpx.Client:
+    return httpx.Client(base_url=d.url, timeout=60, headers=session_headers())
+
+
+def json_err(r, status, field):
+    assert r.status_code == status, (r.status_code, r.text[:300])
+    body = r.json()
+    assert set(body) == {"error", "field"} and body["field"] == field and body["error"], body
+    assert TOKEN not in r.text
+    return body
+
+
+def concrete(path: str) -> str:
+    """A route path with its parameters filled in."""
+    fill = {"{row}": "0", "{map_id}": "room01_sim-a", "{path:path}": "x"}
+    return re.sub(r"\{[^}]+\}", lambda m: fill.get(m.group(0), "abcdefgh12"), path)
+
+
+def _routes():
+    from app.server.routers import ALL
+
+    return [r for router in ALL for r in router.routes]
+
+
+def http_routes(d) -> list[tuple[str, str]]:
+    """(method, path) of every HTTP route the app mounts (the routers of app.server.routers.ALL)."""
+    return [(m, concrete(r.path)) for r in _routes() if isinstance(r, APIRoute) for m in sorted(r.methods - {"HEAD"})]
+
+
+def ws_routes(d) -> list[str]:
+    return [concrete(r.path) for r in _routes() if isinstance(r, (APIWebSocketRoute, WebSocketRoute))]
+
+
+def ws_url(d, path: str) -> str:
+    return d.url.replace("http://", "ws://").rstrip("/") + path
+
+
+def viser_proto() -> list[str]:
+    import viser
+
+    return [f"viser-v{viser.__version__}"]
+
+
+# ------------------------------------------------------------------------------------------ no GET side effect
+def test_no_get_has_a_side_effect(sdash, maps):
+    """Every GET route, authorised, with a fresh tab: nothing written, the evaluation not started."""
+    eval_dir = maps[0].parent / "_eval"
+    gets = [p for m, p in http_routes(sdash) if m == "GET" and p != "/api/events"]  # the stream never ends
+    assert len(gets) > 25 and "/api/eval" in gets and "/api/export/voxels.ply" in gets
+    with authed(sdash) as c:
+        for path in gets:
+            r = c.get(path)
+            assert r.status_code < 500, (path, r.status_code, r.text[:300])
+        assert c.get("/api/eval").json()["status"] == "idle"
+    # (EvalPanels.cache_dir, app/services, still makes the empty folder while looking for a cached result)
+    assert not (eval_dir.exists() and any(eval_dir.rglob("*"))) and list(sdash.export_dir.iterdir()) == []
+
+
+def test_post_eval_starts_it(sdash, maps):
+    with authed(sdash) as c:
+        assert c.get("/api/eval").json()["status"] == "idle"
+        assert c.post("/api/eval").json()["status"] in ("running", "done")
+        t0 = time.time()
+        while (r := c.get("/api/eval").json())["status"] == "running":
+            assert time.time() - t0 < 240
+            time.sleep(1.0)
+        assert r["status"] == "done", r
+    assert (maps[0].parent / "_eval").is_dir()
+
+
+# ------------------------------------------------------------------------------------------ token
+def test_token_guards_every_http_route(sdash):
+    routes = http_routes(sdash) + [("GET", "/static/app.css"), ("GET", "/static/js/api.js"), ("GET", "/openapi.json"),
+                                   ("GET", "/docs"), ("GET", "/no/such/page")]
+    assert len(routes) > 35 and ("POST", "/api/eval") in routes and ("GET", "/viewer/s/abcdefgh12/x") in routes
+    with anon(sdash) as c:
+        for method, path in routes:
+            json_err(c.request(method, path, json={}), 401, "token")
+            json_err(c.request(method, path, json={}, headers={"Authorization": "token wrong-token-123"}), 401,
+                     "token")
+            json_err(c.request(method, path, json={}, cookies={f"lsm-token-{sdash.port}": TOKEN[:-1]}), 401, "token")
+    with authed(sdash) as c:  # the same pages with the token
+        for path in ("/", "/static/app.css", "/openapi.json", "/docs", "/api/status", "/viewer/"):
+            assert c.get(path).status_code == 200, path
+
+
+def test_token_query_once_then_cookie(sdash):
+    with httpx.Client(base_url=sdash.url, timeout=60) as browser:
+        r = browser.get(f"/?token={TOKEN}&map=room01_sim-a")
+        assert r.status_code == 303 and r.headers["location"] == "/?map=room01_sim-a"  # the token leaves the URL
+        cookie = r.headers["set-cookie"]
+        assert cookie.startswith(f"lsm-token-{sdash.port}={TOKEN};")
+        assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Path=/" in cookie
+        assert browser.get("/?map=room01_sim-a").status_code == 200  # the cookie from now on
+        assert browser.get("/api/status").status_code == 200
+        r = browser.get("/viewer/s/abcdefgh12/?hideViserLogo")
+        assert r.status_code == 200 and "<html" in r.text.lower()
+    with httpx.Client(base_url=sdash.url, timeout=60) as script:  # an API URL with the token: answered directly
+        r = script.get(f"/api/status?token={TOKEN}")
+        assert r.status_code == 200 and "HttpOnly" in r.headers["set-cookie"]
+    assert sdash.login_url == f"{sdash.url}?token={TOKEN}"
+
+
+def test_token_guards_the_viewer_websocket(sdash):
+    paths = ws_routes(sdash)
+    assert {"/viewer", "/viewer/", "/viewer/s/abcdefgh12"} <= set(paths)
+    for path in paths:
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            websockets.sync.client.connect(ws_url(sdash, path), subprotocols=viser_proto(), open_timeout=10)
+        assert e.value.response.status_code == 403
+    cookie = {"Cookie": f"lsm-token-{sdash.port}={TOKEN}"}
+    for url, headers in ((ws_url(sdash, "/viewer/s/wstoken001"), cookie),
+                         (ws_url(sdash, f"/viewer/s/wstoken002?token={TOKEN}"), {})):
+        with websockets.sync.client.connect(url, subprotocols=viser_proto(), open_timeout=10, max_size=None,
+                                            additional_headers=headers) as ws:
+            msg = ws.recv(timeout=10)
+            assert isinstance(msg, bytes) and viser_frame(msg)
+
+
+def test_token_file_is_private(tmp_path):
+    from app.server.security import new_token
+
+    old = os.umask(0o002)
+    try:
+        token, path = new_token(tmp_path / "sub" / "token")
+    finally:
+        os.umask(old)
+    assert path.read_text().strip() == token and len(token) >= 32
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert new_token(path)[0] != token  # a new one per server start
+
+
+def test_short_token_refused(maps):
+    from app.server.runner import Dashboard
+    from backend.errors import LSMError
+
+    with pytest.raises(LSMError, match="at least 8"):
+        Dashboard([maps[0]], port=0, token="short")
+
+
+# ------------------------------------------------------------------------------------------ Host and Origin
+def test_host_allow_list(sdash):
+    port = sdash.port
+    with authed(sdash) as c:
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"LOCALHOST:{port}", f"[::1]:{port}",
+                     f"{EXTRA_HOST}:{port}", "localhost"):
+            assert c.get("/api/status", headers={"Host": host}).status_code == 200, host
+        for host in (f"evil.example:{port}", f"localhost.evil.example:{port}", f"10.1.2.3:{port}", "", f":{port}",
+                     f"127.0.0.1.nip.io:{port}"):
+            body = json_err(c.get("/api/status", headers={"Host": host}), 400, "Host")
+            assert "--allow-host" in body["error"]
+    with anon(sdash) as c:  # checked before the token: a rebinding page learns nothing else
+        json_err(c.get("/", headers={"Host": f"evil.example:{port}"}), 400, "Host")
+    with pytest.raises(websockets.exceptions.InvalidStatus):
+        websockets.sync.client.connect(ws_url(sdash, f"/viewer/s/hostcheck1?token={TOKEN}"), open_timeout=10,
+                                       subprotocols=viser_proto(), additional_headers={"Host": "evil.example"})
+
+
+def test_foreign_origin_refused(sdash):
+    own = f"http://127.0.0.1:{sdash.port}"
+    with authed(sdash) as c:
+        for origin in ("http://evil.example", f"http://localhost:{sdash.port}", "null", f"https://127.0.0.1:1"):
+            json_err(c.post("/api/query", json={"text": "sofa"}, headers={"Origin": origin}), 403, "Origin")
+            json_err(c.get("/api/eval", headers={"Origin": origin}), 403, "Origin")
+        assert c.post("/api/query", json={"text": "sofa"}, headers={"Origin": own}).status_code == 200
+    for origin in ("http://evil.example", "null"):
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            websockets.sync.client.connect(ws_url(sdash, f"/viewer/s/origin0001?token={TOKEN}"), origin=origin,
+                                           subprotocols=viser_proto(), open_timeout=10)
+        assert e.value.response.status_code == 403
+    with websockets.sync.client.connect(ws_url(sdash, f"/viewer/s/origin0002?token={TOKEN}"), origin=own,
+                                        subprotocols=viser_proto(), open_timeout=10, max_size=None) as ws:
+        assert viser_frame(ws.recv(timeout=10))
+
+
+def test_loopback_needs_no_token_and_other_binds_do(maps):
+    from app.server.security import allowed_hosts, is_loopback
+
+    assert all(is_loopback(h) for h in ("127.0.0.1", "localhost", "::1", "[::1]", "127.0.0.2"))
+    assert not any(is_loopback(h) for h in ("0.0.0.0", "::", "192.168.1.5", "example.org"))
+    assert {"localhost", "127.0.0.1", "::1", "192.168.1.5", "lab.example"} == set(
+        allowed_hosts("192.168.1.5", ["Lab.Example:8000"]))
+    with running_dashboard([maps[0]]) as d:
+        assert d.token is None and d.login_url == d.url
+        assert httpx.get(d.url + "api/status", timeout=30).status_code == 200
