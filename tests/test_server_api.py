@@ -323,7 +323,7 @@ def test_follow_mode(dash):
                                    ("POST", "/api/view/cut", {"mode": "none"}),
                                    ("POST", "/api/pick", {"ray_origin": [1, 1, 5], "ray_direction": [0, 0, -1]}),
                                    ("DELETE", "/api/selection", None), ("POST", "/api/camera", {"preset": "top"}),
-                                   ("GET", "/api/voxels/room01_sim-a/0?highlight=true", None)]:
+                                   ("POST", "/api/voxels/room01_sim-a/0", None)]:
             err(b.request(method, path, json=body), 409, "follow", "read-only")
         # the presenter's next query reaches the follower's event stream and its GET routes
         a.post("/api/query", json={"text": "chair", "mode": "threshold", "threshold": 0.3})
@@ -639,6 +639,13 @@ def test_voxel_pick_and_events(client, dash, maps):
     err(client.get(f"/api/voxels/room01_sim-a/{m.n}"), 404, "row")
     err(client.get("/api/voxels/room01_sim-a/-1"), 422)
     err(client.get("/api/voxels/nope/0"), 404, "map_id")
+    # a GET only reads; POST is the same answer and highlights the voxel's instance in the tab's view
+    scene = session_of(dash, client).scene
+    client.delete("/api/selection")
+    assert "pick" not in scene._overlays
+    assert client.get(f"/api/voxels/room01_sim-a/{row}").json() == v and "pick" not in scene._overlays
+    h = client.post(f"/api/voxels/room01_sim-a/{row}").json()
+    assert h == {**v, "instance_size": h["instance_size"]} and h["instance_size"] > 10 and "pick" in scene._overlays
 
     # SSE stream of this tab: a pick (what a click in the viewer does) is pushed to it, not to another tab
     ev, other = Events(dash, sid_of(client)), Events(dash, "someothertab1")

@@ -233,3 +233,48 @@ def test_loopback_needs_no_token_and_other_binds_do(maps):
     with running_dashboard([maps[0]]) as d:
         assert d.token is None and d.login_url == d.url
         assert httpx.get(d.url + "api/status", timeout=30).status_code == 200
+
+
+def test_serve_on_all_interfaces_generates_a_token(tmp_path, maps):
+    """`lsm serve --host 0.0.0.0`: a token is generated, kept 0600, printed with the URL and what is exposed."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cache = tmp_path / "cache"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "XDG_CACHE_HOME": str(cache)}
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", str(maps[0]), "--host", "0.0.0.0", "--port",
+                          str(port), "--export-dir", str(tmp_path / "exports")],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    token_path = cache / "lsm-inspector" / "token"
+    try:
+        t0 = time.time()
+        ready = False
+        while time.time() - t0 < 120 and p.poll() is None and not ready:
+            time.sleep(0.3)
+            if not token_path.exists():
+                continue
+            token = token_path.read_text().strip()
+            try:
+                ready = httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=2,
+                                  headers={"Authorization": f"token {token}"}).status_code == 200
+            except httpx.HTTPError:
+                pass
+        assert ready, "dashboard never answered"
+        assert stat.S_IMODE(token_path.stat().st_mode) == 0o600 and len(token) >= 32
+        json_err(httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5), 401, "token")
+        json_err(httpx.get(f"http://127.0.0.1:{port}/", timeout=5, headers={"Host": f"rebind.example:{port}"}),
+                 400, "Host")
+        r = httpx.get(f"http://127.0.0.1:{port}/?token={token}", timeout=5)
+        assert r.status_code == 303 and "HttpOnly" in r.headers["set-cookie"]
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert f":{port}/?token={token}" in out and "every network interface" in out and str(token_path) in out
+    assert out.count(token) == 1, "the token is printed once, in the URL, and logged nowhere"

@@ -16,7 +16,9 @@ def register(sub) -> None:
                                    "queryability and distinctness panels (plotly), exports. With no maps, serves "
                                    "the simulated sample set in sample_maps/ (generating it when missing).")
     p.add_argument("maps", nargs="*", help=".lsm.h5 maps or folders of them (default: sample_maps/)")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1, this machine only)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1, this machine only; any other address requires "
+                        "a token)")
     p.add_argument("--port", type=int, default=8000, help="port of the page (default 8000)")
     p.add_argument("--encoder", default=None, help="text encoder id (default: the one each map records)")
     p.add_argument("--force-encoder", action="store_true",
@@ -30,6 +32,12 @@ def register(sub) -> None:
                         "(default 1800)")
     p.add_argument("--max-sessions", type=int, default=64, metavar="N",
                    help="at most N sessions (tabs) at once; the least recently used is dropped first (default 64)")
+    p.add_argument("--token", default=None, metavar="T",
+                   help="require token T of every request (default: none on 127.0.0.1; on any other --host a "
+                        "random one, printed with the URL and kept in ~/.cache/lsm-inspector/token, mode 0600)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="a host name the page may be reached by besides localhost and the --host address "
+                        "(repeatable; other Host headers are refused, which stops DNS rebinding)")
     p.set_defaults(func=run)
 
 
@@ -57,20 +65,35 @@ def ensure_samples(folder: Path) -> Path:
     return folder
 
 
+def exposure(dash, host: str) -> str:
+    """What binding a non-loopback ``host`` exposes, printed before the URL."""
+    where = "every network interface of this machine" if host in ("0.0.0.0", "::", "") else f"the address {host}"
+    kept = f" (kept in {dash.token_path}, readable by you only)" if dash.token_path else ""
+    out = dash.services.export_dir.resolve()
+    return (f"  WARNING: listening on {where}, port {dash.port}. Anyone who can reach it and has the token{kept} "
+            f"can read the loaded maps (voxels, labels, colours, file names), run queries and evaluations, and "
+            f"write exports into {out}. Every request needs the token; the Host header must be "
+            f"localhost, {host if host not in ('0.0.0.0', '::', '') else 'an IP address, this host name'} or an "
+            f"--allow-host name.")
+
+
 def run(args) -> int:
     from app.server.runner import Dashboard
+    from app.server.security import is_loopback
 
     t0 = time.time()
     maps = args.maps or [ensure_samples(sample_dir())]
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
                      eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
-                     max_sessions=args.max_sessions)
+                     max_sessions=args.max_sessions, token=args.token, allow_hosts=args.allow_host)
     infos = dash.services.catalogue.infos
     n = len(infos)
     sim = sum(i.header.simulated for i in infos.values())
     print(f"LSM Inspector: {n} map{'s' if n != 1 else ''}{f' ({sim} simulated)' if sim else ''}; "
           f"viewer on 127.0.0.1:{dash.viewer.port} (proxied under /viewer/); one session per browser tab", flush=True)
-    print(f"  open {dash.url}   (API: {dash.url}docs; Ctrl-C stops)   [{time.time() - t0:.1f} s]", flush=True)
+    if not is_loopback(args.host):
+        print(exposure(dash, args.host), flush=True)
+    print(f"  open {dash.login_url}   (API: {dash.url}docs; Ctrl-C stops)   [{time.time() - t0:.1f} s]", flush=True)
     try:
         dash.serve()
     except KeyboardInterrupt:

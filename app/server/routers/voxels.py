@@ -9,17 +9,21 @@ from backend.errors import LSMError
 from app.viewer import camera_looking_at
 
 import app.server.models as M
-from ..deps import MutableDep, ServicesDep, SessionDep, ShownDep
+from ..deps import MutableDep, ServicesDep, ShownDep
 
 router = APIRouter(prefix="/api", tags=["voxels"])
 
 
 @router.get("/voxels/{map_id}/{row}", response_model=M.VoxelInfo,
             summary="One voxel: label, instance, RGB, similarity to the current query, five nearest labels")
-def voxel(map_id: str, session: SessionDep, services: ServicesDep, row: int = Path(ge=0), highlight: bool = False):
-    if highlight:
-        services.sessions.read_only(session)
-    return services.sessions.shown(session).voxel(map_id, row, highlight=highlight)
+def voxel(map_id: str, session: ShownDep, row: int = Path(ge=0)):
+    return session.voxel(map_id, row, highlight=False)
+
+
+@router.post("/voxels/{map_id}/{row}", response_model=M.VoxelInfo,
+             summary="The same as GET, and highlight the voxel's instance in the tab's view (a GET never changes it)")
+def voxel_highlight(map_id: str, session: MutableDep, row: int = Path(ge=0)):
+    return session.voxel(map_id, row, highlight=True)
 
 
 @router.post("/pick", response_model=M.PickResponse,
