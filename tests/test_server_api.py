@@ -768,10 +768,10 @@ def test_eval_computed_in_background_and_cached(client, dash, maps):
         r = client.get("/api/eval").json()
     assert r["status"] == "done", r
     assert r["source"] in ("computed in the background", "cache")
-    out = r["out_dir"]
+    assert "/" not in r["out_dir"]  # its name only: no absolute paths in responses
+    out = os.path.join(maps[0].parent, "_eval", r["out_dir"])
     for f in ("summary.json", "intra.csv", "inter_pairs.csv.gz", "resolution.csv", "queryability.csv", "report.html"):
         assert os.path.isfile(os.path.join(out, f)), f
-    assert out.startswith(str(maps[0].parent / "_eval"))
     figs = r["figures"]
     assert figs["intra"]["data"] and figs["resolution"]["data"]
     # one map per method here: no inter-map pairs, and the panel says why
@@ -824,7 +824,7 @@ def test_exports(client, dash, maps):
     assert len(pos) == res.mask.size and int((col == [255, 127, 14]).all(axis=1).sum()) == res.n_matches
     # save into the export folder, atomically, under a checked name
     r = client.post("/api/export", json={"kind": "csv", "name": "sofa_run"}).json()
-    assert r["path"].endswith("sofa_run.csv") and os.path.getsize(r["path"]) == r["bytes"]
+    assert r["path"] == "sofa_run.csv" and os.path.getsize(dash.services.export_dir / r["path"]) == r["bytes"]
     assert not [p for p in os.listdir(dash.services.export_dir) if p.endswith(".tmp")]
     for bad in ("../../etc/passwd", "a/b", "..", ".hidden", "x" * 200, "semi;colon"):
         err(client.post("/api/export", json={"kind": "csv", "name": bad}), 400, "name")

@@ -97,10 +97,13 @@ def test_no_get_has_a_side_effect(sdash, maps):
     eval_dir = maps[0].parent / "_eval"
     gets = [p for m, p in http_routes(sdash) if m == "GET" and p != "/api/events"]  # the stream never ends
     assert len(gets) > 25 and "/api/eval" in gets and "/api/export/voxels.ply" in gets
+    folders = {str(maps[0].parent), str(maps[0].parent.resolve()), str(sdash.export_dir)}
     with authed(sdash) as c:
         for path in gets:
             r = c.get(path)
             assert r.status_code < 500, (path, r.status_code, r.text[:300])
+            if "json" in r.headers.get("content-type", ""):  # no absolute paths in responses
+                assert not any(f in r.text for f in folders), (path, r.text[:300])
         assert c.get("/api/eval").json()["status"] == "idle"
     # (EvalPanels.cache_dir, app/services, still makes the empty folder while looking for a cached result)
     assert not (eval_dir.exists() and any(eval_dir.rglob("*"))) and list(sdash.export_dir.iterdir()) == []
@@ -278,3 +281,101 @@ def test_serve_on_all_interfaces_generates_a_token(tmp_path, maps):
             p.kill()
     assert f":{port}/?token={token}" in out and "every network interface" in out and str(token_path) in out
     assert out.count(token) == 1, "the token is printed once, in the URL, and logged nowhere"
+
+
+# ------------------------------------------------------------------------------------------ bounded requests
+def test_body_cap(sdash):
+    from app.server.security import MAX_BODY
+
+    big = b'{"text": "' + b"x" * (MAX_BODY + 10) + b'"}'
+    with authed(sdash) as c:
+        json_err(c.post("/api/query", content=big, headers={"Content-Type": "application/json"}), 413, "body")
+
+        def chunks():  # no Content-Length: counted while it arrives
+            for k in range(0, len(big), 64 * 1024):
+                yield big[k:k + 64 * 1024]
+
+        json_err(c.post("/api/query", content=chunks(), headers={"Content-Type": "application/json"}), 413, "body")
+        r = c.post("/api/query", content=b'{"text": "sofa"}', headers={"Content-Type": "application/json"})
+        assert r.status_code == 200  # a normal body still goes through
+
+
+def test_slow_and_half_sent_requests_time_out(sdash):
+    """A half-sent head, a head dripped one byte at a time and a half-sent body are all let go in time."""
+    import socket
+    import threading
+
+    from app.server.security import BODY_TIMEOUT, HEAD_TIMEOUT
+
+    host, port = "127.0.0.1", sdash.port
+    head = (f"POST /api/query HTTP/1.1\r\nHost: {host}:{port}\r\nAuthorization: token {TOKEN}\r\n"
+            f"X-LSM-Session: slowclient1\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n").encode()
+    results: dict[str, tuple[float, bytes]] = {}
+
+    def run(name, send):
+        s = socket.create_connection((host, port), timeout=HEAD_TIMEOUT + BODY_TIMEOUT + 10)
+        t0 = time.time()
+        try:
+            send(s)
+            data, first = b"", None
+            while chunk := s.recv(65536):
+                first = first or time.time()
+                data += chunk
+        except OSError:
+            data = b"<reset>"
+        results[name] = ((first or time.time()) - t0, data)  # until the answer, or the close when none
+        s.close()
+
+    def half_head(s):
+        s.sendall(head[:30])
+
+    def drip(s):
+        for b in head[:60]:
+            try:
+                s.sendall(bytes([b]))
+            except OSError:
+                return
+            time.sleep(1.0)
+
+    def half_body(s):
+        s.sendall(head + b'{"text": ')
+
+    threads = [threading.Thread(target=run, args=(n, f)) for n, f in
+               (("head", half_head), ("drip", drip), ("body", half_body))] + \
+              [threading.Thread(target=run, args=(f"head{k}", half_head)) for k in range(20)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(HEAD_TIMEOUT + BODY_TIMEOUT + 20)
+    assert len(results) == len(threads)
+    for name, (dt, data) in results.items():
+        if name == "body":
+            assert data.startswith(b"HTTP/1.1 408") and b'"field": "body"' in data, data[:200]
+            assert dt < BODY_TIMEOUT + 3
+        else:  # closed without an answer once the head deadline passed
+            assert HEAD_TIMEOUT - 1 < dt < HEAD_TIMEOUT + 3 and b"200 OK" not in data, (name, dt, data[:200])
+    with authed(sdash) as c:  # the server is fine
+        assert c.get("/api/status").status_code == 200
+
+
+def test_5xx_bodies_carry_no_exception_text(sdash):
+    """An unexpected exception in a route: 500 with a generic message, the details only in the log."""
+    from fastapi import APIRouter
+
+    secret = "/very/secret/path/internal-detail"
+    router = APIRouter()
+
+    @router.get("/api/_test_boom")
+    def boom():
+        raise RuntimeError(f"failure reading {secret}")
+
+    sdash.app.include_router(router)
+    with authed(sdash) as c:
+        body = json_err(c.get("/api/_test_boom"), 500, None)
+    assert secret not in body["error"] and "RuntimeError" not in body["error"] and "internal error" in body["error"]
+
+
+def test_lsm_error_bodies_name_files_not_folders(sdash, maps):
+    with authed(sdash) as c:
+        r = c.post("/api/query", json={"text": "sofa", "map_id": "no-such-map"})
+        assert r.status_code == 404 and str(maps[0].parent) not in r.text

@@ -1,8 +1,14 @@
-"""Every failure becomes a JSON body ``{"error": message, "field": name}`` with a 4xx status."""
+"""Every failure becomes a JSON body ``{"error": message, "field": name}`` with a 4xx status.
+
+No body carries an absolute path (an LSMError's path is shown as its file name) and no 5xx body
+carries exception text (an unexpected exception is logged, its body says only "internal error";
+LSMError messages are written for users and kept, e.g. the 503 "encoder still loading") (issue 12 §4).
+"""
 
 from __future__ import annotations
 
 import logging
+from pathlib import PurePath
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -22,7 +28,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(LSMError)
     async def lsm_error(request: Request, exc: LSMError):
         status = exc.status if 400 <= int(exc.status) < 600 else 400
-        return _body(str(exc), exc.field, status)
+        message = str(exc)
+        if exc.path:  # no absolute paths in responses: the file name is enough for the page
+            message = message.replace(exc.path, PurePath(exc.path).name)
+        return _body(message, exc.field, status)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError):
@@ -45,4 +54,4 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception):
         log.exception("unexpected error on %s", request.url.path)
-        return _body(f"internal error ({exc.__class__.__name__}: {exc})", None, 500)
+        return _body("internal error (details in the server log)", None, 500)

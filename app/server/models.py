@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional
+from pathlib import PurePath
+from typing import Annotated, Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model
 
 from backend.query import query_schema
 
@@ -17,6 +18,14 @@ ColourBy = Literal[COLOUR_MODES]
 Vec3 = list[float]
 
 
+def file_name(value: str | None) -> str | None:
+    """The last component of a path: responses never carry absolute paths (issue 12 §4)."""
+    return PurePath(value).name if value else value
+
+
+FileName = Annotated[str, AfterValidator(file_name), Field(description="file name only (no folder)")]
+
+
 class ErrorBody(BaseModel):
     error: str = Field(description="what is wrong and what was expected")
     field: Optional[str] = Field(None, description="the request field or file field at fault")
@@ -25,7 +34,7 @@ class ErrorBody(BaseModel):
 # ------------------------------------------------------------------------------------- maps
 class MapInfo(BaseModel):
     id: str = Field(description="map id used in every other route (file name without .lsm.h5)")
-    path: str
+    path: FileName
     name: str = Field(description="scene/method/cell size")
     title: str
     scene: str
@@ -402,7 +411,8 @@ class SelectionResponse(BaseModel):
 # ------------------------------------------------------------------------------------- eval / export
 class EvalResponse(JobStatus):
     source: Optional[str] = Field(None, description="where the result comes from: --eval DIR, cache, or computed")
-    out_dir: Optional[str] = None
+    out_dir: Annotated[Optional[str], AfterValidator(file_name)] = Field(
+        None, description="the folder of the `lsm eval` output (its name only: the cache beside the maps is _eval/NAME)")
     figures: Optional[dict[str, Any]] = Field(None, description="plotly figure JSON per panel")
     summary: Optional[dict[str, Any]] = None
 
@@ -417,7 +427,7 @@ class ExportRequest(BaseModel):
 
 class ExportResponse(BaseModel):
     kind: str
-    path: str
+    path: FileName = Field(description="the file written, in the server's export folder (name only)")
     bytes: int
 
 

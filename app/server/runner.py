@@ -16,7 +16,7 @@ from app.services import Services
 from app.viewer import Viewer
 
 from .main import create_app
-from .security import MAX_BODY, WILDCARD, is_loopback, new_token
+from .security import MAX_BODY, WILDCARD, DeadlineH11Protocol, is_loopback, new_token
 
 WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
 
@@ -76,7 +76,8 @@ class Dashboard:
         # no access log with a token: the first request of a browser carries it in its query string
         config = uvicorn.Config(self.app, host=self.host, port=self.port, log_level=log_level, ws_max_size=WS_MAX_SIZE,
                                 ws_ping_interval=None, timeout_graceful_shutdown=2, lifespan="on",
-                                access_log=token is None)
+                                access_log=token is None, http=DeadlineH11Protocol, timeout_keep_alive=5,
+                                h11_max_incomplete_event_size=16 * 1024)
         self.server = uvicorn.Server(config)
         # long-lived responses (the page's event stream) end as soon as uvicorn starts shutting down
         self.app.state.closing = lambda: bool(self.server.should_exit)

@@ -12,13 +12,19 @@ Every request and websocket upgrade, before any route runs:
    HttpOnly, SameSite=Strict cookie; a page URL is redirected to itself without the token), then the
    cookie; scripts may send ``Authorization: token <T>`` (or ``Bearer``). Compared with
    :func:`hmac.compare_digest`; never logged (the server runs without access log when it has one).
-4. **Body cap**: a request body larger than ``max_body`` is refused with 413 before the route reads it.
+4. **Body cap**: a request body larger than ``max_body`` is refused with 413 before the route reads it;
+   a body that stops arriving for ``BODY_TIMEOUT`` seconds is answered 408.
+
+:class:`DeadlineH11Protocol` (uvicorn's h11 protocol) closes a connection whose request head is not
+complete ``HEAD_TIMEOUT`` seconds after it opened or after its previous response (slow or half-sent
+requests held connections for ever).
 
 The routes' own rule that no GET has a side effect lives in the routers (e.g. ``POST /api/eval``).
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import ipaddress
 import json
@@ -28,11 +34,15 @@ from pathlib import Path
 from typing import Iterable
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD = ("0.0.0.0", "::", "")
 MAX_BODY = 1024 * 1024  # JSON API bodies are small (a query, a selection): 1 MiB is generous
 TOKEN_PARAM = "token"
 BODY_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
+HEAD_TIMEOUT = 10.0  # seconds for a request line and headers to arrive
+BODY_TIMEOUT = 10.0  # seconds of silence allowed while a request body arrives
 
 
 def is_loopback(host: str) -> bool:
@@ -182,7 +192,11 @@ class Guard:
                     await send({"type": "http.response.body", "body": b""})
                     return
         if kind == "http" and scope.get("method") in BODY_METHODS:
-            receive = await self._capped(headers, receive)
+            try:
+                receive = await self._capped(headers, receive)
+            except asyncio.TimeoutError:
+                await refuse(408, f"the request body stopped arriving (nothing for {BODY_TIMEOUT:g} s)", "body")
+                return
             if receive is None:
                 await refuse(413, f"request body too large (the limit is {self.max_body} bytes)", "body")
                 return
@@ -206,7 +220,7 @@ class Guard:
             return None
         chunks, total = [], 0
         while True:
-            message = await receive()
+            message = await asyncio.wait_for(receive(), BODY_TIMEOUT)
             if message["type"] != "http.request":  # the client went away: let the app see it
                 pending = [message]
                 break
@@ -224,3 +238,52 @@ class Guard:
             return pending.pop(0) if pending else await receive()
 
         return replay
+
+
+class DeadlineH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with a deadline for each request head (line and headers).
+
+    Armed when the connection opens and when a response completes (before pipelined requests are
+    parsed), cancelled when a request head is complete or the connection becomes a websocket;
+    when it fires the connection is closed. uvicorn's own keep-alive timer is reset by every byte,
+    so a client sending one byte every few seconds kept its connection for ever.
+    """
+
+    head_timeout = HEAD_TIMEOUT
+    _deadline: asyncio.TimerHandle | None = None
+
+    def _arm(self) -> None:
+        self._disarm()
+        self._deadline = self.loop.call_later(self.head_timeout, self._expire)
+
+    def _disarm(self) -> None:
+        if self._deadline is not None:
+            self._deadline.cancel()
+            self._deadline = None
+
+    def _expire(self) -> None:
+        self._deadline = None
+        if not self.transport.is_closing():
+            self.transport.close()
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._arm()
+
+    def connection_lost(self, exc) -> None:
+        self._disarm()
+        super().connection_lost(exc)
+
+    def handle_events(self) -> None:
+        before = self.cycle
+        super().handle_events()
+        if self.cycle is not before:  # a request head arrived
+            self._disarm()
+
+    def handle_websocket_upgrade(self, event) -> None:
+        self._disarm()
+        super().handle_websocket_upgrade(event)
+
+    def on_response_complete(self) -> None:
+        self._arm()
+        super().on_response_complete()
