@@ -825,6 +825,13 @@ def test_exports(client, dash, maps):
     # save into the export folder, atomically, under a checked name
     r = client.post("/api/export", json={"kind": "csv", "name": "sofa_run"}).json()
     assert r["path"] == "sofa_run.csv" and os.path.getsize(dash.services.export_dir / r["path"]) == r["bytes"]
+    # an existing file is never replaced silently
+    before = (dash.services.export_dir / "sofa_run.csv").read_bytes()
+    client.post("/api/query", json={"text": "bed"})
+    err(client.post("/api/export", json={"kind": "csv", "name": "sofa_run"}), 409, "name", "already exists")
+    assert (dash.services.export_dir / "sofa_run.csv").read_bytes() == before
+    r2 = client.post("/api/export", json={"kind": "csv", "name": "sofa_run", "overwrite": True}).json()
+    assert r2["path"] == "sofa_run.csv" and (dash.services.export_dir / "sofa_run.csv").read_bytes() != before
     assert not [p for p in os.listdir(dash.services.export_dir) if p.endswith(".tmp")]
     for bad in ("../../etc/passwd", "a/b", "..", ".hidden", "x" * 200, "semi;colon"):
         err(client.post("/api/export", json={"kind": "csv", "name": bad}), 400, "name")

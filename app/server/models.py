@@ -423,6 +423,7 @@ class ExportRequest(BaseModel):
     name: Optional[str] = Field(None, description="file name stem: letters, digits, '.', '_', '-'")
     width: Optional[int] = Field(None, ge=64, le=4096)
     height: Optional[int] = Field(None, ge=64, le=4096)
+    overwrite: bool = Field(False, description="replace a file of the same name (otherwise 409)")
 
 
 class ExportResponse(BaseModel):

@@ -9,6 +9,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
+from backend.errors import LSMError
+
 from app.services import exports
 
 import app.server.models as M
@@ -58,6 +60,10 @@ def metrics_json(session: SessionDep, shown: ShownDep, services: ServicesDep, na
 @router.post("", response_model=M.ExportResponse, summary="Write an export into the server's export folder")
 def save(req: M.ExportRequest, session: SessionDep, shown: ShownDep, services: ServicesDep):
     stem = exports.export_stem(shown, req.name)
+    name = f"{stem}.{req.kind}"
+    if not req.overwrite and (services.export_dir / name).exists():  # never replace a file silently
+        raise LSMError(f"{name} already exists in the export folder; choose another name or pass overwrite: true",
+                       field="name", status=409)
     data = _build(services, session, shown, req.kind, req.width, req.height)
     target = exports.save(services.export_dir, stem, req.kind, data)
     return {"kind": req.kind, "path": str(target), "bytes": len(data)}

@@ -23,6 +23,8 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.viewer import SESSION_RE
 
+from ..security import TOKEN_PARAM
+
 router = APIRouter(tags=["viewer"], include_in_schema=False)
 
 HOP = {"connection", "keep-alive", "transfer-encoding", "upgrade", "content-length", "server", "date"}
@@ -70,7 +72,8 @@ async def _forward(path: str, request: Request) -> Response:
     url = f"{base}/{path}"
     headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
     try:
-        async with client.stream("GET", url, params=request.query_params, headers=headers) as r:
+        params = [(k, v) for k, v in request.query_params.multi_items() if k != TOKEN_PARAM]  # the token stays here
+        async with client.stream("GET", url, params=params, headers=headers) as r:
             body = b"".join([chunk async for chunk in r.aiter_raw()])
             out_headers = {k: v for k, v in r.headers.items() if k.lower() not in HOP}
             out_headers["cache-control"] = "no-cache"
