@@ -379,3 +379,39 @@ def test_lsm_error_bodies_name_files_not_folders(sdash, maps):
     with authed(sdash) as c:
         r = c.post("/api/query", json={"text": "sofa", "map_id": "no-such-map"})
         assert r.status_code == 404 and str(maps[0].parent) not in r.text
+
+
+# ------------------------------------------------------------------------------------------ a real browser
+@pytest.mark.browser
+def test_browser_with_the_token_url(sdash):
+    """Chromium opens the printed URL once: the token leaves the address bar, the page, its event
+    stream and the 3D view's websocket (inside the viewer iframe) all work on the HttpOnly cookie."""
+    from playwright.sync_api import sync_playwright
+
+    from _browser import CHROMIUM
+    from _server import CHROMIUM_ARGS
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            pg = b.new_context().new_page()
+            errors: list[str] = []
+            pg.on("pageerror", lambda e: errors.append(str(e)))
+            pg.goto(sdash.login_url)
+            pg.wait_for_function("document.body.dataset.ready === '1' && "
+                                 "document.querySelector('#encoder-badge').classList.contains('ready')",
+                                 timeout=120_000)
+            assert TOKEN not in pg.url and TOKEN not in pg.evaluate("document.cookie")  # HttpOnly
+            sid = pg.evaluate("window.LSM.sid")
+            with authed(sdash) as c:
+                t0 = time.time()
+                while c.get("/api/session", headers={"X-LSM-Session": sid}).json()["viewer_clients"] < 1:
+                    assert time.time() - t0 < 60, "the viewer websocket never connected with the cookie"
+                    time.sleep(0.3)
+            assert not errors, errors
+            # another browser without the cookie gets nothing
+            other = b.new_context().new_page()
+            r = other.goto(sdash.url)
+            assert r.status == 401 and "token" in other.content()
+        finally:
+            b.close()
