@@ -14,8 +14,13 @@ Embeddings are cached per (encoder, template set, text) by :func:`embed_texts`.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
+import stat
 import threading
+import zipfile
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Protocol, Sequence, runtime_checkable
@@ -177,22 +182,37 @@ class OpenClipEncoder:
 
 
 class TableEncoder:
-    """Precomputed embeddings from an ``.npz`` with ``texts`` (K,) str and ``vectors`` (K, D) float32."""
+    """Precomputed embeddings from an ``.npz`` with ``texts`` (K,) str and ``vectors`` (K, D) float32.
 
-    def __init__(self, file: str) -> None:
+    The file must be a regular file (never a FIFO or device) holding an ``.npz`` archive; texts must be
+    unique (a duplicate would silently keep one of its vectors). ``cache_id`` names the table by its
+    resolved path and content hash, so two tables with the same file name, or a table rewritten in
+    place, never share cached embeddings (``id`` stays ``table:<file name>``, as maps record it).
+    """
+
+    def __init__(self, file: str, *, data: bytes | None = None) -> None:
         path = Path(file).expanduser()
-        if not path.is_file():
-            raise LSMError("no such embedding table", path=path, field="encoder")
+        if data is None:
+            path, data = read_table_file(file)
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(io.BytesIO(data), allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise LSMError(f"not a readable .npz table ({e.__class__.__name__}: {e})", path=path,
+                           field="encoder") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise LSMError("is a plain .npy array; expected an .npz archive with arrays 'texts' and 'vectors' "
+                           "(np.savez)", path=path, field="encoder")
+        try:
+            with z:
                 if "texts" not in z or "vectors" not in z:
                     raise LSMError(f"expected arrays 'texts' and 'vectors', found {sorted(z.files)}",
                                    path=path, field="encoder")
                 texts, vectors = z["texts"], z["vectors"]
         except LSMError:
             raise
-        except (OSError, ValueError, EOFError) as e:
-            raise LSMError(f"not a readable .npz table ({e})", path=path, field="encoder") from None
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+            raise LSMError(f"not a readable .npz table, truncated or corrupt ({e.__class__.__name__}: {e})",
+                           path=path, field="encoder") from None
         if texts.ndim != 1 or texts.dtype.kind not in "US":
             raise LSMError(f"'texts' must be a (K,) string array, got {texts.dtype} {texts.shape}",
                            path=path, field="texts")
@@ -201,11 +221,18 @@ class TableEncoder:
                            path=path, field="vectors")
         if not np.all(np.isfinite(vectors)) or np.any(np.linalg.norm(vectors, axis=1) == 0):
             raise LSMError("'vectors' contains NaN, Inf or zero rows", path=path, field="vectors")
+        strs = [str(t) for t in texts.astype(str)]
+        uniq, counts = np.unique(np.array(strs, dtype=str), return_counts=True)
+        if np.any(counts > 1):
+            dup = uniq[counts > 1]
+            raise LSMError(f"{dup.size} texts appear more than once (first: {str(dup[0])!r}, "
+                           f"{int(counts[counts > 1][0])} times); expected each text once", path=path, field="texts")
         # label spellings are embedded in readable form: a table may store either spelling
-        self._table = {readable(str(t)): i for i, t in enumerate(texts.astype(str))}
-        self._table.update({str(t): i for i, t in enumerate(texts.astype(str))})
+        self._table = {readable(t): i for i, t in enumerate(strs)}
+        self._table.update({t: i for i, t in enumerate(strs)})
         self._vectors = _unit(vectors)
         self.id = f"table:{path.name}"
+        self.cache_id = f"table:{path.resolve()}#{hashlib.sha256(data).hexdigest()[:16]}"
         self.dim = int(vectors.shape[1])
 
     def encode(self, texts: Sequence[str]) -> np.ndarray:
@@ -215,6 +242,30 @@ class TableEncoder:
             raise LSMError(f"text {missing[0]!r}{', ' + repr(missing[1]) if len(missing) > 1 else ''}"
                            f"{more} is not in the embedding table {self.id}", field="query")
         return self._vectors[[self._table[t] for t in texts]].copy()
+
+
+def read_table_file(file: str) -> tuple[Path, bytes]:
+    """(resolved path, bytes) of an embedding table; a regular file only (checked before opening)."""
+    path = Path(file).expanduser()
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise LSMError("no such embedding table", path=path, field="encoder") from None
+    except OSError as e:
+        raise LSMError(f"cannot be read ({e.strerror or e})", path=path, field="encoder") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise LSMError("is not a regular file (a directory, FIFO or device); expected an .npz table",
+                       path=path, field="encoder")
+    try:
+        return path.resolve(), path.read_bytes()
+    except OSError as e:
+        raise LSMError(f"cannot be read ({e.strerror or e})", path=path, field="encoder") from None
+
+
+def cache_id(encoder: TextEncoder) -> str:
+    """What cached embeddings of ``encoder`` are keyed by: its ``cache_id`` if it has one (tables:
+    resolved path + content hash), else its ``id``."""
+    return getattr(encoder, "cache_id", None) or encoder.id
 
 
 _ENCODERS: dict[str, TextEncoder] = {}
@@ -240,10 +291,17 @@ def get_encoder(encoder_id: str) -> TextEncoder:
     if not isinstance(encoder_id, str) or not encoder_id.strip():
         raise LSMError("encoder id is empty", field="encoder")
     key = encoder_id.strip()
+    kind, _, rest = key.partition(":")
+    if kind == "table" and rest:  # keyed by resolved path + content hash: a rewritten table is re-read
+        path, data = read_table_file(rest)
+        tkey = f"table:{path}#{hashlib.sha256(data).hexdigest()}"
+        with _ENC_LOCK:
+            if tkey not in _ENCODERS:
+                _ENCODERS[tkey] = TableEncoder(rest, data=data)
+            return _ENCODERS[tkey]
     with _ENC_LOCK:
         if key in _ENCODERS:
             return _ENCODERS[key]
-        kind, _, rest = key.partition(":")
         if key == "minilm":
             enc: TextEncoder = MiniLMEncoder()
         elif kind == "hf-clip" and rest:
@@ -251,8 +309,6 @@ def get_encoder(encoder_id: str) -> TextEncoder:
         elif kind == "open-clip" and rest.count(":") >= 1:
             arch, _, ckpt = rest.partition(":")
             enc = OpenClipEncoder(arch, ckpt)
-        elif kind == "table" and rest:
-            enc = TableEncoder(rest)
         elif kind == "clip":
             raise LSMError(f"encoder {key!r} needs CLIP weights, which are never downloaded; pass "
                            f"--encoder hf-clip:<local folder> or open-clip:<arch>:<checkpoint file> "
@@ -283,7 +339,7 @@ def resolve_encoder(m, encoder_id: str | None = None, *, force: bool = False) ->
 
 
 class _Cache:
-    """LRU cache of unit embeddings keyed by (encoder id, template set, text)."""
+    """LRU cache of unit embeddings keyed by (:func:`cache_id` of the encoder, template set, text)."""
 
     def __init__(self, size: int = 20000) -> None:
         self._d: OrderedDict[tuple[str, str, str], np.ndarray] = OrderedDict()
@@ -321,9 +377,10 @@ def embed_texts(encoder: TextEncoder, texts: Sequence[str], templates: str = "no
     texts = check_texts(texts)
     tpl = get_templates(templates)
     out = np.empty((len(texts), encoder.dim), np.float32)
+    cid = cache_id(encoder)
     todo: dict[str, list[int]] = {}
     for i, t in enumerate(texts):
-        v = CACHE.get((encoder.id, templates, t))
+        v = CACHE.get((cid, templates, t))
         if v is None:
             todo.setdefault(t, []).append(i)
         else:
@@ -337,7 +394,7 @@ def embed_texts(encoder: TextEncoder, texts: Sequence[str], templates: str = "no
                            f"({len(prompts)}, {encoder.dim})", field="encoder")
         vecs = _unit(vecs.reshape(len(uniq), len(tpl), encoder.dim).mean(axis=1))
         for q, v in zip(uniq, vecs):
-            CACHE.put((encoder.id, templates, q), v)
+            CACHE.put((cid, templates, q), v)
             for i in todo[q]:
                 out[i] = v
     return out

@@ -96,6 +96,10 @@ class LatentMap:
             raise self._err("cell_size", f"expected a positive number of metres, got {self.cell_size}")
         if not np.all(np.isfinite(self.origin)):
             raise self._err("origin", "expected 3 finite numbers")
+        corners = self.origin + (np.stack([idx.min(axis=0), idx.max(axis=0)]).astype(np.float64) + 0.5) * self.cell_size
+        if not np.all(np.isfinite(corners)) or np.abs(corners).max() > 1e9:
+            raise self._err("cell_size", f"voxel centres reach {np.abs(corners).max():.3g} m; expected a map "
+                                         f"within 1e9 m of the origin (is the cell size or origin wrong?)")
         # NaN / Inf, and norms in one chunked pass
         norms = self.norms  # raises on non-finite rows
         if not np.any(norms > 0):
@@ -111,6 +115,9 @@ class LatentMap:
         self.weights = self._opt(self.weights, "weights", (n,), np.float32, integer=False)
         if self.weights is not None and not np.all(np.isfinite(self.weights)):
             raise self._err("weights", "contains NaN or Inf")
+        if self.weights is not None and self.weights.size and float(self.weights.min()) < 0:
+            raise self._err("weights", f"negative weight {float(self.weights.min()):g} at row "
+                                       f"{int(np.argmin(self.weights))}; expected observation weights >= 0")
         # unique voxels
         vol, off = self.grid
         if int((vol >= 0).sum()) != n:
@@ -214,8 +221,8 @@ class LatentMap:
         if self._grid is None:
             with self._lock:
                 if self._grid is None:
-                    off = self.indices.min(axis=0)
-                    shape = tuple((self.indices.max(axis=0) - off + 1).tolist())
+                    off = self.indices.min(axis=0).astype(np.int64)  # int64: the extent of int32 indices overflows int32
+                    shape = tuple((self.indices.max(axis=0).astype(np.int64) - off + 1).tolist())
                     cells = int(np.prod(shape, dtype=np.int64))
                     if cells > 2_000_000_000:
                         raise self._err("indices", f"bounding box of {shape} cells is too large for a dense grid")

@@ -219,3 +219,160 @@ def test_vlmaps_occupied_ids_bomb_under_a_small_budget(tmp_path, monkeypatch):
     assert import_vlmaps(p).n == 3  # legal: 25 MB volume, default budget
     monkeypatch.setenv("LSM_MEMORY_BUDGET", str(50 << 20))
     refused(lambda: import_vlmaps(p), "occupied_ids", "memory budget")
+
+
+# ---------------------------------------------------------------------------------------- §3 one line, no silent wrong result
+def raw_map(path, *, indices, features=None, cell_size=0.05, origin=(0.0, 0.0, 0.0), **optional):
+    """A native file written with h5py directly (any dtype, byte order or value)."""
+    n = len(indices)
+    features = np.ones((n, 4), np.float32) if features is None else features
+    with h5py.File(path, "w") as h:
+        h.attrs.update({"format": "lsm-inspector-map", "format_version": 1, "cell_size": cell_size,
+                        "origin": np.asarray(origin, np.float64), "method": "t", "encoder": "e"})
+        h.create_dataset("indices", data=indices)
+        h.create_dataset("features", data=features)
+        for k, v in optional.items():
+            h.create_dataset(k, data=v)
+    return path
+
+
+def test_index_extent_overflowing_int32_is_one_line(tmp_path, capsys):
+    big = np.iinfo(np.int32)
+    p = raw_map(tmp_path / "far.lsm.h5", indices=np.array([[big.max, 0, 0], [big.min, 0, 0]], np.int32))
+    _, e = within(lambda: read_map(p))
+    assert e is None or isinstance(e, LSMError), repr(e)  # a legal far-apart map, or one clear line
+    code, e = within(lambda: main(["info", str(p)]))
+    err = capsys.readouterr().err
+    assert e is None and code in (0, 2) and "Traceback" not in err
+
+
+def test_indices_beyond_int32_are_refused(tmp_path):
+    p = raw_map(tmp_path / "i64.lsm.h5", indices=np.array([[2**40, 0, 0], [0, 0, 0]], np.int64))
+    refused(lambda: read_map(p), str(p), "indices", "int32")
+
+
+def test_huge_coordinates_are_refused(tmp_path):
+    p = raw_map(tmp_path / "huge.lsm.h5", indices=np.array([[0, 0, 0], [1, 0, 0]], np.int32), cell_size=1e300)
+    refused(lambda: read_map(p), str(p), "cell_size", "voxel centres reach")
+    p = raw_map(tmp_path / "huge2.lsm.h5", indices=np.array([[0, 0, 0], [1, 0, 0]], np.int32), origin=(1e20, 0, 0))
+    refused(lambda: read_map(p), "voxel centres reach")
+
+
+def test_big_endian_arrays_are_converted(tmp_path):
+    rng = np.random.default_rng(1)
+    idx = np.array([[0, 0, 0], [1, 2, 3], [4, 0, 1]])
+    f = rng.standard_normal((3, 6)).astype(np.float32)
+    p = raw_map(tmp_path / "be.lsm.h5", indices=idx.astype(">i4"), features=f.astype(">f4"),
+                labels=np.array([1, 2, 3], ">i2"), weights=np.array([1, 2, 3], ">f4"),
+                instances=np.array([-1, 0, 5], ">i4"))
+    for mmap in (False, True):
+        m = read_map(p, mmap=mmap)
+        assert m.features.dtype == np.float32 and m.features.dtype.isnative
+        assert np.array_equal(np.asarray(m.features), f) and np.array_equal(m.indices, idx)
+        assert m.labels.tolist() == [1, 2, 3] and m.weights.tolist() == [1, 2, 3] and m.instances.tolist() == [-1, 0, 5]
+    assert read_header(p).dim == 6
+
+
+def test_big_endian_vlmaps_is_converted(tmp_path):
+    a = F.vlmaps_arrays()
+    p = F.write_h5(tmp_path / "scene7" / "vlmap" / "vlmaps.h5df",
+                   {**a, "grid_feat": a["grid_feat"].astype(">f4"), "occupied_ids": a["occupied_ids"].astype(">i4"),
+                    "weight": a["weight"].astype(">f4")})
+    m = import_vlmaps(p)
+    assert np.array_equal(m.features, a["grid_feat"]) and m.weights.dtype.isnative
+
+
+def test_negative_weights_are_refused(tmp_path):
+    p = raw_map(tmp_path / "w.lsm.h5", indices=np.array([[0, 0, 0], [1, 0, 0]], np.int32),
+                weights=np.array([1.0, -2.0], np.float32))
+    refused(lambda: read_map(p), str(p), "weights", "negative weight -2")
+    a = F.vlmaps_arrays()
+    v = F.write_h5(tmp_path / "scene7" / "vlmap" / "vlmaps.h5df", {**a, "weight": -a["weight"]})
+    refused(lambda: import_vlmaps(v), str(v), "weight", "negative")
+
+
+def test_truncated_maps_are_one_line(tmp_path):
+    good = native_map(tmp_path).read_bytes()
+    for keep in (0.1, 0.5, 0.9, 0.99):
+        p = tmp_path / "cut.lsm.h5"
+        p.write_bytes(good[: int(len(good) * keep)])
+        refused(lambda: read_map(p), str(p))
+        refused(lambda: read_header(p), str(p))
+
+
+# ---------------------------------------------------------------------------------------- §3 OpenScene
+def test_openscene_huge_coordinates_are_refused(tmp_path):
+    from backend.io.importers.openscene import import_openscene
+
+    coords = F.region_points().copy()
+    coords[0, 0] = 1e20
+    pth = F.write_pth(tmp_path / "scan_0.pth", coords=coords)
+    npy = tmp_path / "scan_0_openscene_feat_distill.npy"
+    np.save(npy, F.unit_rows(5, 16).astype(np.float16))
+    refused(lambda: import_openscene([pth], features=[npy]), str(pth), "coords", "too far")
+
+
+def test_openscene_big_endian_npy_is_converted(tmp_path):
+    from backend.io.importers.openscene import import_openscene
+
+    pth = F.write_pth(tmp_path / "scan_0.pth")
+    f = F.unit_rows(5, 16)
+    np.save(tmp_path / "le.npy", f)
+    np.save(tmp_path / "be.npy", f.astype(">f4"))
+    a = import_openscene([pth], features=[tmp_path / "le.npy"])
+    b = import_openscene([pth], features=[tmp_path / "be.npy"])
+    assert np.array_equal(a.features, b.features) and np.array_equal(a.indices, b.indices)
+
+
+def test_openscene_fifo_files_are_never_opened(tmp_path):
+    from backend.io.importers.openscene import import_openscene
+
+    pth = F.write_pth(tmp_path / "scan_0.pth")
+    fifo = tmp_path / "pipe.npy"
+    os.mkfifo(fifo)
+    refused(lambda: import_openscene([pth], features=[fifo]), str(fifo), "FIFO")
+    refused(lambda: import_openscene([fifo], features=[fifo]), str(fifo), "FIFO")
+
+
+# ---------------------------------------------------------------------------------------- §3 embedding tables
+def _table(path, texts, vectors=None):
+    vectors = np.eye(len(texts), 8, dtype=np.float32) + 0.1 if vectors is None else vectors
+    np.savez(path, texts=np.array(texts), vectors=vectors)
+    return path
+
+
+def test_table_truncated_plain_npy_and_fifo_are_one_line(tmp_path):
+    from backend.encoders import get_encoder
+
+    good = _table(tmp_path / "t.npz", ["a", "b", "c"]).read_bytes()
+    for keep in (0.3, 0.6, 0.95):
+        (tmp_path / f"cut{keep}.npz").write_bytes(good[: int(len(good) * keep)])
+        refused(lambda: get_encoder(f"table:{tmp_path / f'cut{keep}.npz'}"), "cut", "not a readable .npz table")
+    np.save(tmp_path / "plain.npy", np.ones((3, 8), np.float32))
+    refused(lambda: get_encoder(f"table:{tmp_path / 'plain.npy'}"), "plain.npy", "plain .npy")
+    os.mkfifo(tmp_path / "pipe.npz")
+    refused(lambda: get_encoder(f"table:{tmp_path / 'pipe.npz'}"), "pipe.npz", "not a regular file")
+    refused(lambda: get_encoder(f"table:{tmp_path}"), "not a regular file")
+
+
+def test_table_duplicate_texts_are_refused(tmp_path):
+    from backend.encoders import get_encoder
+
+    p = _table(tmp_path / "dup.npz", ["sofa", "chair", "sofa"])
+    refused(lambda: get_encoder(f"table:{p}"), "dup.npz", "texts", "'sofa'", "more than once")
+
+
+def test_tables_with_the_same_name_never_share_a_cache_entry(tmp_path):
+    from backend.encoders import embed_texts, get_encoder
+
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    va, vb = np.eye(2, 8, dtype=np.float32), np.eye(2, 8, k=3, dtype=np.float32)
+    a = get_encoder(f"table:{_table(tmp_path / 'x' / 'emb.npz', ['sofa', 'bed'], va)}")
+    b = get_encoder(f"table:{_table(tmp_path / 'y' / 'emb.npz', ['sofa', 'bed'], vb)}")
+    assert a.id == b.id == "table:emb.npz"  # what maps record stays the file name
+    assert np.allclose(embed_texts(a, ["sofa"]), va[:1]) and np.allclose(embed_texts(b, ["sofa"]), vb[:1])
+    _table(tmp_path / "x" / "emb.npz", ["sofa", "bed"], vb)  # rewritten in place: new content, new entry
+    c = get_encoder(f"table:{tmp_path / 'x' / 'emb.npz'}")
+    assert c is not a and np.allclose(embed_texts(c, ["sofa"]), vb[:1])
+    assert get_encoder(f"table:{tmp_path / 'x' / 'emb.npz'}") is c

@@ -219,6 +219,8 @@ def _accumulate(regions: list[_Region], inv: np.ndarray, n_vox: int, dim: int,
         for s in range(0, m, BLOCK_ROWS):
             e = min(m, s + BLOCK_ROWS)
             block = r.feat[r.pick[s:e]] if r.pick is not None else np.array(r.feat[s:e])  # memmap -> memory
+            if block.dtype != block.dtype.newbyteorder("="):
+                block = block.astype(block.dtype.newbyteorder("="))  # big-endian .npy: converted (torch needs native)
             chunk = torch.from_numpy(block).float()  # torch converts float16 faster than numpy
             norms = torch.linalg.vector_norm(chunk, dim=1)
             bad = ~torch.isfinite(norms)
@@ -304,6 +306,12 @@ def import_openscene(points: Sequence[str | Path], *, features: Sequence[str | P
         missing = regions[with_labels.index(False)].points_path
         raise LSMError("has no labels but other regions do; expected all regions labelled or none",
                        path=missing, field="labels")
+    limit = float(np.iinfo(np.int32).max) * 0.5 * cell_size  # cell indices are int32
+    for r in regions:
+        far = float(np.abs(r.coords).max())
+        if far > limit:
+            raise LSMError(f"coordinates reach {far:.3g} m, too far for int32 cell indices at {cell_size:g} m "
+                           f"(limit {limit:.3g} m); expected metres", path=r.points_path, field="coords")
     tick(progress, 0.3, "voxelising")
     coords = np.concatenate([r.coords for r in regions])
     bins = bin_points(coords, cell_size)
