@@ -145,6 +145,8 @@ def test_token_query_once_then_cookie(sdash):
         assert cookie.startswith(f"lsm-token-{sdash.port}={TOKEN};")
         assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and "Path=/" in cookie
         assert browser.get("/?map=room01_sim-a").status_code == 200  # the cookie from now on
+        r = browser.get(f"/no such/page?token={TOKEN}")  # the redirect target is quoted
+        assert r.status_code == 303 and r.headers["location"] == "/no%20such/page"
         assert browser.get("/api/status").status_code == 200
         r = browser.get("/viewer/s/abcdefgh12/?hideViserLogo")
         assert r.status_code == 200 and "<html" in r.text.lower()
@@ -187,8 +189,9 @@ def test_short_token_refused(maps):
     from app.server.runner import Dashboard
     from backend.errors import LSMError
 
-    with pytest.raises(LSMError, match="at least 8"):
-        Dashboard([maps[0]], port=0, token="short")
+    for bad in ("short", "has space in it", "semi;colon=x", "x" * 300):
+        with pytest.raises(LSMError, match="at least 8"):
+            Dashboard([maps[0]], port=0, token=bad)
 
 
 # ------------------------------------------------------------------------------------------ Host and Origin

@@ -16,7 +16,7 @@ from app.services import Services
 from app.viewer import Viewer
 
 from .main import create_app
-from .security import MAX_BODY, WILDCARD, DeadlineH11Protocol, is_loopback, new_token
+from .security import MAX_BODY, TOKEN_RE, WILDCARD, DeadlineH11Protocol, is_loopback, new_token
 
 WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
 
@@ -52,8 +52,9 @@ class Dashboard:
         """``token``: required of every request (None: none on a loopback ``host``, a generated one,
         kept in :func:`app.server.security.token_file`, on any other); ``allow_hosts``: extra names the
         Host header may carry; ``max_body``: the largest request body accepted (bytes)."""
-        if token is not None and len(token) < 8:
-            raise LSMError("the token must have at least 8 characters", field="--token")
+        if token is not None and not TOKEN_RE.fullmatch(token):
+            raise LSMError("the token must have at least 8 characters, all letters, digits or . _ ~ + / = -",
+                           field="--token")
         self.token_path: Path | None = None
         if token is None and not is_loopback(host):
             token, self.token_path = new_token()

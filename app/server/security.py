@@ -29,15 +29,17 @@ import hmac
 import ipaddress
 import json
 import os
+import re
 import secrets
 from pathlib import Path
 from typing import Iterable
-from urllib.parse import parse_qsl, urlencode, urlsplit
+from urllib.parse import parse_qsl, quote, urlencode, urlsplit
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD = ("0.0.0.0", "::", "")
+TOKEN_RE = re.compile(r"[A-Za-z0-9._~+/=-]{8,256}")  # safe in a URL query and a cookie value
 MAX_BODY = 1024 * 1024  # JSON API bodies are small (a query, a selection): 1 MiB is generous
 TOKEN_PARAM = "token"
 BODY_METHODS = {"POST", "PUT", "PATCH", "DELETE"}
@@ -185,7 +187,7 @@ class Guard:
                 path = scope.get("path", "/")
                 if kind == "http" and scope.get("method") == "GET" and not path.startswith("/api/"):
                     rest = urlencode([(k, v) for k, v in query if k != TOKEN_PARAM])
-                    location = (scope.get("root_path", "") + path) + (f"?{rest}" if rest else "")
+                    location = quote(scope.get("root_path", "") + path) + (f"?{rest}" if rest else "")
                     await send({"type": "http.response.start", "status": 303,
                                 "headers": [(b"location", location.encode("latin-1")), (b"content-length", b"0"),
                                             (b"cache-control", b"no-store")] + set_cookie})
