@@ -241,6 +241,44 @@ def test_loopback_needs_no_token_and_other_binds_do(maps):
         assert httpx.get(d.url + "api/status", timeout=30).status_code == 200
 
 
+def _serve(args, env_extra):
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", **env_extra}
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", *args, "--port", str(port)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    return p, port
+
+
+def test_serve_token_from_the_environment(tmp_path, maps):
+    import signal
+
+    p, port = _serve([str(maps[0]), "--host", "127.0.0.1", "--export-dir", str(tmp_path)],
+                     {"LSM_INSPECTOR_TOKEN": TOKEN})
+    try:
+        t0, ok = time.time(), False
+        while time.time() - t0 < 120 and p.poll() is None and not ok:
+            time.sleep(0.3)
+            try:
+                ok = httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=2,
+                               headers={"Authorization": f"token {TOKEN}"}).status_code == 200
+            except httpx.HTTPError:
+                pass
+        assert ok, "dashboard never answered"
+        json_err(httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5), 401, "token")
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert f"127.0.0.1:{port}/?token={TOKEN}" in out and "WARNING" not in out  # loopback: nothing exposed
+
+
 def test_serve_on_all_interfaces_generates_a_token(tmp_path, maps):
     """`lsm serve --host 0.0.0.0`: a token is generated, kept 0600, printed with the URL and what is exposed."""
     import signal

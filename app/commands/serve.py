@@ -9,6 +9,8 @@ from pathlib import Path
 
 from backend.errors import LSMError
 
+TOKEN_ENV = "LSM_INSPECTOR_TOKEN"  # the token without putting it on a command line (visible in `ps`)
+
 
 def register(sub) -> None:
     p = sub.add_parser("serve", help="open the interactive dashboard",
@@ -33,8 +35,9 @@ def register(sub) -> None:
     p.add_argument("--max-sessions", type=int, default=64, metavar="N",
                    help="at most N sessions (tabs) at once; the least recently used is dropped first (default 64)")
     p.add_argument("--token", default=None, metavar="T",
-                   help="require token T of every request (default: none on 127.0.0.1; on any other --host a "
-                        "random one, printed with the URL and kept in ~/.cache/lsm-inspector/token, mode 0600)")
+                   help="require token T of every request (default: $LSM_INSPECTOR_TOKEN if set, else none on "
+                        "127.0.0.1 and on any other --host a random one, printed with the URL and kept in "
+                        "~/.cache/lsm-inspector/token, mode 0600)")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
                    help="a host name the page may be reached by besides localhost and the --host address "
                         "(repeatable; other Host headers are refused, which stops DNS rebinding)")
@@ -85,7 +88,8 @@ def run(args) -> int:
     maps = args.maps or [ensure_samples(sample_dir())]
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
                      eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
-                     max_sessions=args.max_sessions, token=args.token, allow_hosts=args.allow_host)
+                     max_sessions=args.max_sessions, token=args.token or os.environ.get(TOKEN_ENV) or None,
+                     allow_hosts=args.allow_host)
     infos = dash.services.catalogue.infos
     n = len(infos)
     sim = sum(i.header.simulated for i in infos.values())
