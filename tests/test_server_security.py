@@ -456,3 +456,14 @@ def test_browser_with_the_token_url(sdash):
             assert r.status == 401 and "token" in other.content()
         finally:
             b.close()
+
+
+def test_response_models_strip_folders():
+    """The response models map every path field to a name (what the routes return goes through them)."""
+    import app.server.models as M
+
+    r = M.EvalResponse.model_validate({"status": "done", "progress": 1.0, "source": "--eval /home/u/runs/r1",
+                                       "out_dir": "/home/u/runs/r1"})
+    assert (r.source, r.out_dir) == ("--eval r1", "r1")
+    assert M.EvalResponse.model_validate({"status": "done", "progress": 1.0, "source": "cache"}).source == "cache"
+    assert M.ExportResponse(kind="csv", path="/srv/exports/a.csv", bytes=3).path == "a.csv"

@@ -23,6 +23,13 @@ def file_name(value: str | None) -> str | None:
     return PurePath(value).name if value else value
 
 
+def eval_source(value: str | None) -> str | None:
+    """``--eval /abs/dir`` shown as ``--eval dir``: no absolute paths in responses."""
+    if value and value.startswith("--eval "):
+        return "--eval " + PurePath(value[len("--eval "):]).name
+    return value
+
+
 FileName = Annotated[str, AfterValidator(file_name), Field(description="file name only (no folder)")]
 
 
@@ -410,7 +417,8 @@ class SelectionResponse(BaseModel):
 
 # ------------------------------------------------------------------------------------- eval / export
 class EvalResponse(JobStatus):
-    source: Optional[str] = Field(None, description="where the result comes from: --eval DIR, cache, or computed")
+    source: Annotated[Optional[str], AfterValidator(eval_source)] = Field(
+        None, description="where the result comes from: --eval DIR (its name only), cache, or computed")
     out_dir: Annotated[Optional[str], AfterValidator(file_name)] = Field(
         None, description="the folder of the `lsm eval` output (its name only: the cache beside the maps is _eval/NAME)")
     figures: Optional[dict[str, Any]] = Field(None, description="plotly figure JSON per panel")
