@@ -60,7 +60,7 @@ class LatentMap:
         self._lock = threading.Lock()
         self._norms: np.ndarray | None = None
         self._inv_norms: np.ndarray | None = None
-        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+        self._grid: tuple | None = None  # see _index
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
         self.cell_size = float(self.cell_size)
         if self.validate:
@@ -119,8 +119,7 @@ class LatentMap:
             raise self._err("weights", f"negative weight {float(self.weights.min()):g} at row "
                                        f"{int(np.argmin(self.weights))}; expected observation weights >= 0")
         # unique voxels
-        vol, off = self.grid
-        if int((vol >= 0).sum()) != n:
+        if not self._unique():
             raise self._err("indices", "duplicate voxel indices (every occupied voxel must appear once)")
 
     def _opt(self, a, name, shape, dtype, *, integer: bool):
@@ -214,45 +213,68 @@ class LatentMap:
         return d * (inv if d.ndim == 1 else inv[:, None])
 
     # ------------------------------------------------------------------ grid
+    _MAX_KEYS = 1 << 62  # bounding-box cells a linear int64 key can address
+
     @property
-    def grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """(volume, offset): dense int32 volume over the bounding box, -1 empty, else the voxel row;
-        voxel i sits at ``volume[tuple(indices[i] - offset)]``."""
+    def offset(self) -> np.ndarray:
+        """(3,) int64 smallest index per axis: the corner of the bounding box."""
+        return self._index[2]
+
+    @property
+    def _index(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]:
+        """(sorted linear keys, their rows, offset, bounding-box shape): a sorted-key lookup whose size
+        follows N, not the bounding box, so sparse or far-apart maps cost nothing extra."""
         if self._grid is None:
             with self._lock:
                 if self._grid is None:
-                    off = self.indices.min(axis=0).astype(np.int64)  # int64: the extent of int32 indices overflows int32
-                    shape = tuple((self.indices.max(axis=0).astype(np.int64) - off + 1).tolist())
-                    cells = int(np.prod(shape, dtype=np.int64))
-                    if cells > 2_000_000_000:
-                        raise self._err("indices", f"bounding box of {shape} cells is too large for a dense grid")
-                    vol = np.full(shape, -1, dtype=np.int32)
-                    loc = self.indices - off
-                    vol[loc[:, 0], loc[:, 1], loc[:, 2]] = np.arange(self.n, dtype=np.int32)
-                    self._grid = (vol, off)
+                    off = self.indices.min(axis=0).astype(np.int64)  # int64: int32 extents overflow int32
+                    shape = tuple(int(x) for x in self.indices.max(axis=0).astype(np.int64) - off + 1)
+                    if float(shape[0]) * shape[1] * shape[2] >= self._MAX_KEYS:
+                        raise self._err("indices", f"bounding box of {shape} cells is too large to index; "
+                                                   f"expected a map spanning fewer than 2^62 cells")
+                    keys = self._keys(self.indices, off, shape)
+                    order = np.argsort(keys, kind="stable").astype(np.int32)
+                    self._grid = (keys[order], order, off, shape)
         return self._grid
+
+    @staticmethod
+    def _keys(indices: np.ndarray, off: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+        loc = np.asarray(indices, dtype=np.int64) - off
+        return (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]
+
+    @property
+    def grid(self) -> tuple[None, np.ndarray]:
+        """``(None, offset)``: kept for callers that only need the offset; the dense volume is gone
+        (issue 12 §2). Use :attr:`offset`, :meth:`lookup`, :meth:`to_dense`."""
+        return None, self.offset
+
+    def _unique(self) -> bool:
+        keys = self._index[0]
+        return not bool(np.any(keys[1:] == keys[:-1]))
 
     def lookup(self, indices: np.ndarray) -> np.ndarray:
         """Row of each given grid index (M, 3), -1 where no voxel is occupied."""
-        vol, off = self.grid
-        loc = np.asarray(indices, dtype=np.int64) - off
-        inside = np.all((loc >= 0) & (loc < np.array(vol.shape)), axis=1)
+        keys, rows, off, shape = self._index
+        loc = np.asarray(indices, dtype=np.int64).reshape(-1, 3) - off
+        inside = np.all((loc >= 0) & (loc < np.array(shape)), axis=1)
         out = np.full(len(loc), -1, dtype=np.int32)
-        out[inside] = vol[loc[inside, 0], loc[inside, 1], loc[inside, 2]]
+        q = self._keys(loc[inside], np.zeros(3, np.int64), shape)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        hit = keys[pos] == q
+        out[np.flatnonzero(inside)[hit]] = rows[pos[hit]]
         return out
 
     def to_dense(self, values: np.ndarray, fill=0) -> np.ndarray:
-        """Scatter per-voxel ``values`` (N,) into the dense bounding-box volume."""
-        vol, off = self.grid
-        out = np.full(vol.shape, fill, dtype=np.asarray(values).dtype)
+        """Scatter per-voxel ``values`` (N,) into a dense bounding-box volume (allocated on request only)."""
+        _, _, off, shape = self._index
+        out = np.full(shape, fill, dtype=np.asarray(values).dtype)
         loc = self.indices - off
         out[loc[:, 0], loc[:, 1], loc[:, 2]] = values
         return out
 
     def from_dense(self, volume: np.ndarray) -> np.ndarray:
         """Read a dense bounding-box volume back on occupied voxels only."""
-        _, off = self.grid
-        loc = self.indices - off
+        loc = self.indices - self.offset
         return volume[loc[:, 0], loc[:, 1], loc[:, 2]]
 
     # ------------------------------------------------------------------ misc

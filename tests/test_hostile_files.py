@@ -376,3 +376,23 @@ def test_tables_with_the_same_name_never_share_a_cache_entry(tmp_path):
     c = get_encoder(f"table:{tmp_path / 'x' / 'emb.npz'}")
     assert c is not a and np.allclose(embed_texts(c, ["sofa"]), vb[:1])
     assert get_encoder(f"table:{tmp_path / 'x' / 'emb.npz'}") is c
+
+
+# ---------------------------------------------------------------------------------------- §2 index size follows N
+def test_sparse_and_far_apart_maps_are_accepted_at_the_cost_of_n(tmp_path):
+    import resource
+
+    rng = np.random.default_rng(3)
+    idx = np.stack([rng.choice(1000, 200, replace=False) * 1000, rng.integers(0, 1000, 200) * 1000,
+                    rng.integers(0, 1000, 200)], 1)  # 200 voxels spread over 1e12 cells
+    p = raw_map(tmp_path / "sparse.lsm.h5", indices=idx.astype(np.int32))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    m = read_map(p)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB: no dense volume
+    assert np.array_equal(m.lookup(idx), np.arange(200)) and m.lookup(idx[:1] + 1)[0] == -1
+    big = np.iinfo(np.int32)
+    far = read_map(raw_map(tmp_path / "far2.lsm.h5", indices=np.array([[big.max, 0, 0], [big.min, 0, 0]], np.int32),
+                           cell_size=1e-4))
+    assert far.lookup(np.array([[big.min, 0, 0], [0, 0, 0]])).tolist() == [1, -1]
+    dup = raw_map(tmp_path / "dup.lsm.h5", indices=np.array([[5, 5, 5], [9, 0, 0], [5, 5, 5]], np.int32))
+    refused(lambda: read_map(dup), "indices", "duplicate voxel")

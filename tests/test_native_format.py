@@ -132,8 +132,7 @@ def test_zero_rows_are_allowed_and_have_zero_similarity():
 
 def test_grid_lookup_and_dense():
     m = _map()
-    vol, off = m.grid
-    assert (vol >= 0).sum() == m.n
+    assert np.array_equal(m.offset, m.indices.min(axis=0))
     assert np.array_equal(m.lookup(m.indices), np.arange(m.n))
     assert m.lookup(np.array([[999, 999, 999]]))[0] == -1
     vals = np.arange(m.n, dtype=np.int32)
