@@ -41,7 +41,9 @@ class LatentMap:
     - ``rgb``: optional (N, 3) uint8.
     - ``weights``: optional (N,) float32 observation weights (used when re-voxelising).
 
-    The metric centre of voxel i is ``origin + (indices[i] + 0.5) * cell_size``.
+    The metric centre of voxel i is ``origin + (indices[i] + 0.5) * cell_size``; centres must lie
+    within 1e9 m of (0, 0, 0) and weights be >= 0 (anything else is a wrong cell size, origin or file).
+    Voxels are found by a sorted-key lookup (:meth:`lookup`) whose size follows N, never a dense volume.
     """
 
     indices: np.ndarray

@@ -14,7 +14,7 @@ import pytest
 
 from app.cli import main
 from backend import LatentMap, LSMError, MapMeta
-from backend.io import read_header, read_map, write_map
+from backend.io import read_header, read_label_counts, read_map, write_map
 from backend.io.importers.vlmaps import import_vlmaps
 from backend.io.safety import memory_budget, regular_file
 
@@ -100,7 +100,8 @@ def test_native_datasets_must_be_stored_in_the_file(tmp_path, capsys, kind, name
         F.hostile_external_storage(p, name, _target(tmp_path))
     else:
         F.HOSTILE[kind](p, name)
-    for fn in (lambda: read_map(p), lambda: read_map(p, mmap=True), lambda: read_header(p)):
+    for fn in (lambda: read_map(p), lambda: read_map(p, mmap=True), lambda: read_header(p),
+               lambda: read_label_counts(p)):
         refused(fn, str(p), name, KINDS[kind])
     cli_refused(p, capsys, KINDS[kind], name)
 
