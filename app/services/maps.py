@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from backend.encoders import check_compatible, embed_texts, get_encoder
+from backend.encoders import cache_id, check_compatible, embed_texts, get_encoder
 from backend.errors import LSMError
 from backend.io import MapHeader, find_maps, read_header, read_map
 from backend.labels import get_label_set
@@ -195,7 +195,7 @@ class MapCatalogue:
                 m = self._alive.get(map_id)
             if m is None:
                 m = read_map(info.path)
-                _ = m.grid  # dense index, used by post-processing and lookups
+                _ = m.offset  # the voxel lookup, built once here rather than in the first query
             with self.lock:
                 self._alive[map_id] = m
                 self._keep(map_id, m)
@@ -217,7 +217,7 @@ class MapCatalogue:
 
     def label_embeddings(self, m: LatentMap, enc, templates: str) -> np.ndarray:
         """(K, D) unit text embeddings of the map's query labels (``label_set.query_ids`` order)."""
-        key = (enc.id, templates, m.meta.label_set)
+        key = (cache_id(enc), templates, m.meta.label_set)
         with self.lock:
             e = self._label_emb.get(key)
         if e is None:

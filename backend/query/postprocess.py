@@ -68,7 +68,7 @@ def postprocess(m: LatentMap, mask: np.ndarray, pp: PostProcess) -> np.ndarray:
         out[inside] = g[li[:, 0], li[:, 1], li[:, 2]]
         return out
     if pp.where == "topdown":
-        _, off = m.grid
+        off = m.offset
         loc = m.indices - off
         shape2 = tuple(int(x) for x in loc[:, :2].max(axis=0) + 1)
         img = np.zeros(shape2, dtype=bool)

@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..encoders import TextEncoder, check_compatible, check_texts, embed_texts
+from ..encoders import TextEncoder, cache_id, check_compatible, check_texts, embed_texts
 from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
 from .registry import QueryResult
@@ -106,7 +106,7 @@ class SegmentationCache:
             self._entries.clear()
 
     def _entry(self, m: LatentMap, encoder: TextEncoder, templates: str) -> _Entry:
-        key = (id(m), encoder.id, templates)
+        key = (id(m), cache_id(encoder), templates)
         with self._lock:
             hit = self._entries.get(key)
             if hit is not None and hit.map_ref() is m:
