@@ -157,16 +157,20 @@ def test_follower_mirrors_the_presenter_within_a_second(tabs, dash):
                         f"document.querySelector('#n-matches').dataset.n === '{n}'", timeout=5_000, polling=20)
     dt_text = time.time() - t0
     assert f.inner_text("[data-metric=f1]") == p.inner_text("[data-metric=f1]")
-    # its view: the orange moved from the sofa (time: when the first screenshot showing it was done,
-    # screenshots back to back, so the figure is an upper bound of what a person sees)
-    f_img, t_seen = first_view_showing(f, lambda img: orange_spot(img)[0] > 50
-                                       and np.abs(orange_spot(img)[1] - spot).max() > 0.15, timeout=5)
-    dt_pixels = t_seen - t0
-    p_img = wait_pixels(p, recoloured(50))  # ... to where the presenter's view shows the bed
+    # its view: the orange moved from the sofa. Both views are watched with back-to-back screenshots:
+    # first the presenter's until it shows the bed, then the follower's; the follower's lag behind the
+    # presenter's screen is at most the time between the two finished screenshots (an upper bound: a
+    # follower already showing it costs one screenshot).
+    moved = lambda img: orange_spot(img)[0] > 50 and np.abs(orange_spot(img)[1] - spot).max() > 0.15  # noqa: E731
+    p_img, t_p = first_view_showing(p, moved, timeout=10)
+    f_img, t_f = first_view_showing(f, moved, timeout=5)
+    dt_pixels = t_f - t_p
     assert np.abs(orange_spot(f_img)[1] - orange_spot(p_img)[1]).max() < 0.05, (orange_spot(f_img), orange_spot(p_img))
     ARTIFACTS.mkdir(exist_ok=True)
     shot(f, "14_follower")
-    print(f"follower: query text and metrics after {1000 * dt_text:.0f} ms, its view after {1000 * dt_pixels:.0f} ms")
+    print(f"follower: query text and metrics {1000 * dt_text:.0f} ms after the presenter's answer; its view "
+          f"{1000 * dt_pixels:.0f} ms after the presenter's view (both views updated {1000 * (t_f - t0):.0f} ms "
+          f"after the answer, screenshots included)")
     assert dt_text <= 1.0, dt_text
     assert dt_pixels <= 1.0, dt_pixels
     # stop: the tab is its own again
