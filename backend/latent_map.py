@@ -244,12 +244,6 @@ class LatentMap:
         loc = np.asarray(indices, dtype=np.int64) - off
         return (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]
 
-    @property
-    def grid(self) -> tuple[None, np.ndarray]:
-        """``(None, offset)``: kept for callers that only need the offset; the dense volume is gone
-        (issue 12 §2). Use :attr:`offset`, :meth:`lookup`, :meth:`to_dense`."""
-        return None, self.offset
-
     def _unique(self) -> bool:
         keys = self._index[0]
         return not bool(np.any(keys[1:] == keys[:-1]))

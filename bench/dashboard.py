@@ -183,7 +183,7 @@ def main() -> int:
 
     mm = read_map(path, mmap=True)
     n_vox = mm.n
-    print(f"map: {path.name}: {n_vox:,} voxels, {mm.dim}-d {mm.features.dtype}, grid {mm.grid[0].shape} "
+    print(f"map: {path.name}: {n_vox:,} voxels, {mm.dim}-d {mm.features.dtype}, bounding box {tuple(int(v) for v in mm.indices.max(axis=0) - mm.offset + 1)} cells "
           f"({'simulated sample house' if not args.synthetic else 'synthetic'}; ready in {time.perf_counter() - t:.1f} s)")
     del mm
     ls = mpcat40()
