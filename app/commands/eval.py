@@ -82,6 +82,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from backend.evaluation import evaluate, load_queries, staged_output, summary_dict, write_results
     from backend.io import find_maps, read_map
+    from backend.io.probe import probe
     from backend.labels import mpcat40
 
     from app.report import find_browser, write_report
@@ -93,7 +94,7 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise LSMError("expected a directory for the results", path=out, field="--out")
     paths = find_maps(args.maps)
-    maps = [read_map(p, mmap=True) for p in paths]
+    maps = [read_map(probe(p), mmap=True) for p in paths]
     queries = args.queries
     if queries is not None and queries not in QUERY_SETS:
         queries = load_queries(args.queries, maps[0].label_set if maps else mpcat40())

@@ -12,6 +12,7 @@ from pathlib import Path
 from backend.errors import LSMError
 from backend.io.importers import IMPORTERS, Importer, Param, get_importer
 from backend.io.native import SUFFIX, write_map
+from backend.io.probe import probe
 
 from ..progress import progress_bar
 
@@ -74,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
     """Import with the chosen format, write the map atomically and print a one-line summary."""
     imp = get_importer(args.format)
     out = _check_out(args.out)
+    for prm in (p for p in imp.params if p.kind in ("path", "paths") and getattr(args, p.name)):
+        for f in [getattr(args, prm.name)] if prm.kind == "path" else getattr(args, prm.name):
+            probe(f)  # an HDF5 input is opened in a killable child first (a corrupt one could hang)
     with progress_bar(f"importing {imp.title}") as bar:
         m = imp.run({p.name: getattr(args, p.name) for p in imp.params}, progress=bar)
     with progress_bar(f"writing {out.name}") as bar:

@@ -1,10 +1,15 @@
-"""`lsm info MAP [--json]`: what a map holds, from its header and labels (its features are never read)."""
+"""`lsm info MAP [--json]`: what a map holds, from its header and labels (its features are never read).
+
+The file is opened in a killable child first (``backend.io.probe``): a corrupt one could hang the
+HDF5 library.
+"""
 
 from __future__ import annotations
 
 import json
 
 from backend.io import read_header, read_label_counts
+from backend.io.probe import probe
 from backend.resolution import feature_bits
 
 
@@ -17,7 +22,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    h = read_header(args.map)
+    h = read_header(probe(args.map))
     info = {"path": args.map, "scene": h.scene, "method": h.method, "encoder": h.encoder, "dim": h.dim,
             "n_voxels": h.n_voxels, "cell_size": h.cell_size, "origin": list(h.origin),
             "labels": read_label_counts(args.map)}

@@ -11,6 +11,7 @@ from app.commands.params import add_query_arguments, add_truth_arguments, params
 from backend.encoders import resolve_encoder
 from backend.errors import LSMError
 from backend.io import load_map
+from backend.io.probe import probe
 from backend.io.export import export_points
 from backend.jsonsafe import clean
 from backend import query
@@ -43,7 +44,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix not in (".npy", ".ply"):
         raise LSMError("expected a .npy or .ply output file", path=out, field="--out")
-    m = load_map(args.map)
+    m = load_map(probe(args.map))
     enc = resolve_encoder(m, args.encoder, force=args.force_encoder)
     res = query.run(m, params, enc, force_encoder=args.force_encoder)
     if tp.mode == "labels" and m.labels is None:

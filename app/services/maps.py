@@ -1,7 +1,10 @@
 """What every session shares, loaded once: the map catalogue, loaded maps, text encoders, caches.
 
 - the catalogue: one :class:`MapInfo` per file given to ``lsm serve``, read with
-  ``backend.io.read_header`` (attributes and shapes only, no feature data);
+  ``backend.io.read_header`` (attributes and shapes only, no feature data) once
+  ``backend.io.probe`` has opened the file in a killable child (a corrupt file could hang the
+  HDF5 library); a file that cannot be read is listed in ``load_errors`` with its one-line
+  reason (file name only) and the others are served;
 - loaded maps: read on first use, at most ``max_loaded`` kept (least recently used dropped
   first); a map a session still shows stays alive through that session and is found again
   (weak references), so it is never read twice;
@@ -28,6 +31,7 @@ import numpy as np
 from backend.encoders import cache_id, check_compatible, embed_texts, get_encoder
 from backend.errors import LSMError
 from backend.io import MapHeader, find_maps, read_header, read_map
+from backend.io.probe import probe
 from backend.labels import get_label_set
 from backend.latent_map import LatentMap
 from backend.query import SegmentationCache
@@ -150,9 +154,9 @@ class MapCatalogue:
         for p in find_maps(paths):
             try:
                 mid = _map_id(p, set(self.infos))
-                self.infos[mid] = MapInfo(mid, read_header(p))
-            except LSMError as e:
-                self.load_errors.append(str(e))
+                self.infos[mid] = MapInfo(mid, read_header(probe(p)))
+            except LSMError as e:  # listed as broken, by file name (no folders in responses)
+                self.load_errors.append(str(e).replace(e.path, Path(e.path).name) if e.path else str(e))
         if not self.infos:
             raise LSMError("none of the given files is a readable map: " + "; ".join(self.load_errors))
         self.encoders = Encoders(encoder_id=encoder_id, force_encoder=force_encoder, on_change=on_change)
@@ -194,7 +198,7 @@ class MapCatalogue:
             with self.lock:
                 m = self._alive.get(map_id)
             if m is None:
-                m = read_map(info.path)
+                m = read_map(probe(info.path))  # probed again only if the file changed since start-up
                 _ = m.offset  # the voxel lookup, built once here rather than in the first query
             with self.lock:
                 self._alive[map_id] = m
