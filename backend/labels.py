@@ -89,6 +89,26 @@ def mpcat40() -> LabelSet:
     return LabelSet("mpcat40", tuple(names), tuple(colors))
 
 
+# The candidate label sets of the query modes (methods.md §2.2, §2.3), by name: ``mpcat40`` the 40
+# classes wall..misc (the paper), ``mpcat40+void`` all 42 ids (the reference code's segmentation
+# argmax), ``mp3dcat38`` the 38 names wall..clothes (the reference code's VLMaps benchmark: VLMaps'
+# category list runs void..objects and the benchmark takes its [1:-1]).
+CANDIDATE_SETS = ("mpcat40", "mpcat40+void", "mp3dcat38")
+MP3DCAT38_LAST = "clothes"
+
+
+def candidate_ids(ls: LabelSet, candidates: str = "mpcat40") -> list[int]:
+    """The label ids of the candidate set ``candidates`` of ``ls`` (see :data:`CANDIDATE_SETS`)."""
+    if candidates == "mpcat40":
+        return ls.query_ids
+    if candidates == "mpcat40+void":
+        return list(range(len(ls)))
+    if candidates == "mp3dcat38":
+        return list(range(1, ls.id_of(MP3DCAT38_LAST) + 1))
+    raise LSMError(f"unknown candidate set {candidates!r}; expected one of {', '.join(CANDIDATE_SETS)}",
+                   field="candidates")
+
+
 def get_label_set(name: str) -> LabelSet:
     if name == "mpcat40":
         return mpcat40()

@@ -14,6 +14,7 @@ import pytest
 
 from app.cli import main
 from backend.evaluation import COLUMNS, EvalOptions, evaluate, make_options
+from backend.evaluation.options import CONVENTIONS
 from backend.io import find_maps, read_map, write_map
 from backend.latent_map import LatentMap, MapMeta
 
@@ -194,7 +195,9 @@ def test_reference_preset_and_errors(tmp_path, capsys):
     res = evaluate(maps, preset="reference", modes=["segmentation"], resolutions=[0.05, 0.1])
     o = res.options
     assert (o.w2_mean_term, o.negatives, o.postprocess, o.absent, o.include_void, o.subsample) == \
-        ("norm", "labels", "topdown", "zero", True, None)
+        ("norm", "labels", "topdown", "eps", True, None)
+    assert all(getattr(o, c.name) == c.reference for c in CONVENTIONS)
+    assert all(getattr(EvalOptions(), c.name) == c.paper != c.reference for c in CONVENTIONS)
     assert len(res.queryability) == 2 * 42  # every label including void and unlabeled
     assert {r["n_sampled"] == r["n"] for r in res.intra} == {True}  # no subsampling
     paper = evaluate(maps, modes=["segmentation"], resolutions=[0.05], seed=3)

@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
 from ..metrics import (GaussianFit, all_pairs_w2, count_above_one, fit_gaussian, intra_map, label_kruskal,
                        separation, subsample_labels)
@@ -46,7 +47,9 @@ class LabelSets:
 def label_sets(m: LatentMap, name: str, opts: EvalOptions) -> LabelSets:
     """Intra rows and Gaussian fits of the (subsampled) label sets of one map (§4.1, §5)."""
     ls = m.label_set
-    samples = subsample_labels(m.labels, ratio=opts.subsample, minimum=opts.subsample_min, seed=opts.seed)
+    exclude = () if opts.void_sets else (VOID, UNLABELED)  # the reference code keeps void and unlabeled sets
+    samples = subsample_labels(m.labels, ratio=opts.subsample, minimum=opts.subsample_min, seed=opts.seed,
+                               exclude=exclude)
     rows = intra_map(m.features, m.labels, samples=samples, normalise=opts.normalise)
     base = {"map": name, "method": m.meta.method, "encoder": m.meta.encoder}
     intra = [{**base, **r, "label": ls.names[r["label"]]} for r in rows]
@@ -86,7 +89,8 @@ class InterMap:
 def inter_map(maps: Sequence[LatentMap], names: Sequence[str], sets: Sequence[LabelSets], opts: EvalOptions, *,
               jobs: int = 1, progress: Progress = None) -> InterMap:
     """W2 of every pair of sets from different maps of a (method, encoder) group (§5), their
-    separation (matching vs non-matching medians, §5.2) and the per-label Kruskal-Wallis test (§5.3)."""
+    separation (matching vs non-matching medians, §5.2) and the per-label Kruskal-Wallis test (§5.3),
+    ranked once here by ``opts.separability_order`` (the figures and the dashboard use this rank)."""
     ls = maps[0].label_set
     intra = [r for s in sets for r in s.intra]
     groups: dict[tuple[str, str], list[int]] = {}
@@ -126,7 +130,8 @@ def inter_map(maps: Sequence[LatentMap], names: Sequence[str], sets: Sequence[La
         for k in ks:
             counts += np.bincount(maps[k].labels.astype(np.int64), minlength=len(ls))
         present = sorted({s.fit.label for s in group})
-        for r in label_kruskal(la, lb, W, labels=present):
+        for r in label_kruskal(la, lb, W, labels=present, order=opts.separability_order, names=ls.names,
+                               unranked=(VOID,)):  # the reference code's box plots drop void
             summary.append(_label_row(method, enc_id, ls.names[r["label"]], r, group, int(counts[r["label"]])))
         if len(ks) < 2:
             skipped.append(f"{method} / {enc_id}: only one map, so no inter-map W2 pairs")
@@ -158,5 +163,6 @@ def _label_row(method: str, enc_id: str, label: str, r: dict, group: list[GroupS
             "n_pairs": r["n_matching"] + r["n_non_matching"], "n_matching": r["n_matching"],
             "n_non_matching": r["n_non_matching"], "median_matching": mm,
             "median_non_matching": mn, "ratio": mn / mm if mm > 0 else math.nan,
-            "H": r["H"], "p": r["p"], "n_labels": None, "n_above_one": None,
+            "H": r["H"], "p": r["p"], "worse_than_chance": r["worse_than_chance"], "n_labels": None,
+            "n_above_one": None,
             "mean_intra_ratio": None}

@@ -6,9 +6,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from ..errors import LSMError
 from ..labels import LabelSet
+from ..metrics.distinctness import ORDERS
+from ..metrics.queryability import ABSENT
 from ..query import PostProcess, QueryParams, mode_names
 
 PRESETS = ("paper", "reference")
@@ -36,11 +39,20 @@ class EvalOptions:
     - ``negatives``, ``postprocess``: vlmaps mode (``other`` / ``labels``; ``3d`` (on the occupied
       voxels, sizes in metres) / ``3d-dense`` (the dense grid, sizes in cells, before issue 14) /
       ``topdown`` / ``none``; methods.md §2.2).
-    - ``absent``: ``skip`` (paper: rows with an empty truth are not averaged) or ``zero``.
+    - ``segmentation_candidates``, ``vlmaps_candidates``: the candidate label sets of segmentation
+      and of vlmaps with ``negatives=labels`` (``mpcat40``, ``mpcat40+void``, ``mp3dcat38``);
+      ``unlisted``: a query that is not a candidate competes (``compete``) or matches nothing
+      (``empty``); ``similarity`` (vlmaps): ``cosine`` or ``raw-dot``; ``topdown_pad``: pad the
+      top-down image (``postprocess=topdown``).
+    - ``absent``: ``skip`` (paper: rows with an empty truth are not averaged), ``zero`` or ``eps``
+      (the reference code's +1e-6 denominators: every row averaged, a 0/0 is 0).
     - ``include_void``: void/unlabeled voxels count as negatives instead of being excluded.
     - ``subsample`` (ratio, None = every voxel), ``subsample_min``, ``seed``: §4.1 sampling of the
-      embedding sets; ``normalise``: L2-normalise embeddings before dispersions and W2.
+      embedding sets; ``normalise``: L2-normalise embeddings before dispersions and W2;
+      ``void_sets``: the label sets of §4-5 include void and unlabeled.
     - ``w2_mean_term``: ``squared`` (paper) or ``norm`` (reference code).
+    - ``separability_order``: the rank of the per-label rows and box plots, ``signed-h`` (paper)
+      or ``mannwhitney`` (reference code).
     - ``resolutions``: cell sizes of the sweep (§6); sizes that are not an integer multiple of a
       map's cell size are skipped for that map and listed in ``EvalResult.skipped``.
     """
@@ -53,13 +65,20 @@ class EvalOptions:
     threshold: float = 0.25
     negatives: str = "other"
     postprocess: str = "3d"
+    segmentation_candidates: str = "mpcat40"
+    vlmaps_candidates: str = "mpcat40"
+    unlisted: str = "compete"
+    similarity: str = "cosine"
+    topdown_pad: bool = True
     absent: str = "skip"
     include_void: bool = False
     subsample: float | None = 0.1
     subsample_min: int = 10
     seed: int = 0
     normalise: bool = False
+    void_sets: bool = False
     w2_mean_term: str = "squared"
+    separability_order: str = "signed-h"
     resolutions: tuple[float, ...] = (0.05, 0.1, 0.2)
     otsu_bins: int = 256
 
@@ -74,27 +93,85 @@ class EvalOptions:
     def query_params(self, text: str, mode: str) -> QueryParams:
         """The query of ``text`` in ``mode`` under these options (segmentation may have its own
         template set: ``segmentation_templates``)."""
-        templates = {"segmentation": self.segmentation_templates}.get(mode) or self.templates
+        seg = mode == "segmentation"
+        templates = (seg and self.segmentation_templates) or self.templates
         return QueryParams(text, mode=mode, templates=templates, threshold=self.threshold, negatives=self.negatives,
-                           postprocess=PostProcess(where=self.postprocess))
+                           candidates=self.segmentation_candidates if seg else self.vlmaps_candidates,
+                           unlisted=self.unlisted, similarity=self.similarity,
+                           postprocess=PostProcess(where=self.postprocess, topdown_pad=self.topdown_pad))
+
+
+@dataclass(frozen=True)
+class Convention:
+    """One option on which the two presets differ (methods.md §8): the :class:`EvalOptions` field
+    ``name``, its ``paper`` and ``reference`` values, what it decides (``title``) and where the
+    authors' released code does it (``source``: file and line at the commit of methods.md §8)."""
+
+    name: str
+    paper: Any
+    reference: Any
+    title: str
+    source: str
+
+
+REF = "aalto-intelligent-robotics/latent_semantics"  # the authors' code (methods.md §8)
+CONVENTIONS: tuple[Convention, ...] = (
+    Convention("queries", "mpcat40", "mpcat40+void", "queries: the 40 labels, or all 42 ids",
+               "vlmaps/vlmaps/application/measure_classification.py:62 (every label of the class file)"),
+    Convention("include_void", False, True, "void/unlabeled voxels excluded, or counted as negatives",
+               "vlmaps/vlmaps/utils/classification.py classify_one (truth = gt == label over every voxel)"),
+    Convention("segmentation_candidates", "mpcat40", "mpcat40+void",
+               "segmentation argmax over the 40 labels, or over all 42 ids (void and unlabeled win voxels)",
+               "vlmaps/vlmaps/application/map_classification.py classifyMap (argmax over every class-file name)"),
+    Convention("segmentation_templates", None, "none", "segmentation templates: as `templates`, or bare names",
+               "vlmaps/vlmaps/application/map_classification.py main (get_text_embedding(names[i]))"),
+    Convention("templates", "none", "vlmaps", "templates of vlmaps / threshold: none, or the 63 VLMaps templates",
+               "vlmaps/vlmaps/vlmaps/utils/clip_utils.py:10 (multiple_templates)"),
+    Convention("negatives", "other", "labels", "vlmaps negatives: 'other', or the candidate labels + 'other'",
+               "vlmaps/vlmaps/vlmaps/map/vlmap.py init_categories (get_lseg_score(..., add_other=True))"),
+    Convention("vlmaps_candidates", "mpcat40", "mp3dcat38",
+               "vlmaps candidate labels: the 40 labels, or the 38 names wall..clothes (mp3dcat[1:-1])",
+               "vlmaps/vlmaps/application/measure_classification.py:58 (init_categories(mp3dcat[1:-1]))"),
+    Convention("unlisted", "compete", "empty",
+               "a query that is not a candidate (void, objects, misc, unlabeled): competes, or matches nothing",
+               "vlmaps/vlmaps/vlmaps/utils/index_utils.py:7-20 (find_similar_category_id_static: no return)"),
+    Convention("similarity", "cosine", "raw-dot",
+               "vlmaps scores: renormalised template means and cosine, or unrenormalised means and raw dot "
+               "products (ties to the first candidate)",
+               "vlmaps/vlmaps/vlmaps/utils/clip_utils.py get_lseg_score (np.mean, then map_feats @ text_feats.T)"),
+    Convention("postprocess", "3d", "topdown", "vlmaps post-processing: on the occupied voxels in 3D, or top-down",
+               "vlmaps/vlmaps/vlmaps/map/vlmap.py get_pos (pool_3d_label_to_2d, closing, blur, dilation)"),
+    Convention("topdown_pad", True, False,
+               "top-down image padded, or the occupied box with no padding (closing erodes its border)",
+               "vlmaps/vlmaps/vlmaps/map/vlmap.py get_pos (mask_2d[rmin:rmax+1, cmin:cmax+1]); "
+               "vlmaps/vlmaps/vlmaps/map/map.py generate_cropped_obstacle_map"),
+    Convention("absent", "skip", "eps",
+               "macro averages: rows of absent labels and 0/0 ratios skipped, or +1e-6 denominators (0/0 = 0)",
+               "vlmaps/vlmaps/utils/classification.py macro_precision, macro_recall, macro_f1, macro_iou"),
+    Convention("subsample", 0.1, None, "distinctness sets: 10 % per label (at least 10), or every voxel",
+               "vlmaps/analysis/analyzer.py (every voxel of a label)"),
+    Convention("void_sets", False, True, "intra-map statistics and W2 label sets without, or with void/unlabeled",
+               "vlmaps/analysis/analyzer.py (every label of the class file present in the map)"),
+    Convention("w2_mean_term", "squared", "norm", "W2 mean term: |mu1 - mu2|^2, or |mu1 - mu2|",
+               "vlmaps/analysis/analyzer.py parametric_wsd"),
+    Convention("separability_order", "signed-h", "mannwhitney",
+               "per-label order: Kruskal-Wallis H with worse-than-chance labels last, or the one-sided "
+               "Mann-Whitney U p-value",
+               "vlmaps/analysis/consistency_analysis.py plotMainBoxplot (BoxplotSorting.pval)"),
+)
 
 
 def make_options(name: str = "paper", **overrides) -> EvalOptions:
     """Options of a preset with explicit ``overrides`` (None values are ignored).
 
-    ``paper``: the paper's text (methods.md §2-7). ``reference``: every compatibility option of
-    methods.md §8 at once: W2 mean term ``norm``; vlmaps with ``negatives=labels``, the 63 VLMaps
-    templates and ``postprocess=topdown``; segmentation with bare names; macro averages over 42
-    labels with absent labels as 0 (``absent=zero``, ``include_void``); every voxel (no
-    subsampling) and raw embeddings.
+    ``paper``: the paper's text (methods.md §2-7), the defaults of :class:`EvalOptions`.
+    ``reference``: the authors' released code, every :data:`CONVENTIONS` entry set to its
+    ``reference`` value (methods.md §8).
     """
     if name == "paper":
         base = EvalOptions()
     elif name == "reference":
-        base = EvalOptions(preset="reference", queries="mpcat40+void", templates="vlmaps",
-                           segmentation_templates="none",
-                           negatives="labels", postprocess="topdown", absent="zero", include_void=True,
-                           subsample=None, normalise=False, w2_mean_term="norm")
+        base = EvalOptions(preset="reference", **{c.name: c.reference for c in CONVENTIONS})
     else:
         raise LSMError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}", field="preset")
     opts = replace(base, **{k: v for k, v in overrides.items() if v is not None})
@@ -133,8 +210,11 @@ def validate(o: EvalOptions) -> None:
     bad = [m for m in o.modes if m not in known]
     if bad or not o.modes:
         raise LSMError(f"unknown mode {', '.join(bad) or '(none)'}; expected some of {', '.join(known)}", field="modes")
-    if o.absent not in ("skip", "zero"):
-        raise LSMError(f"unknown absent policy {o.absent!r}; expected skip or zero", field="absent")
+    if o.absent not in ABSENT:
+        raise LSMError(f"unknown absent policy {o.absent!r}; expected one of {', '.join(ABSENT)}", field="absent")
+    if o.separability_order not in ORDERS:
+        raise LSMError(f"unknown separability order {o.separability_order!r}; expected one of {', '.join(ORDERS)}",
+                       field="separability_order")
     if o.w2_mean_term not in ("squared", "norm"):
         raise LSMError(f"unknown w2_mean_term {o.w2_mean_term!r}; expected squared or norm", field="w2_mean_term")
     if o.subsample is not None and not (0 < o.subsample <= 1):
@@ -146,7 +226,8 @@ def validate(o: EvalOptions) -> None:
         for mode in o.modes:
             o.query_params("", mode)
     except LSMError as e:
-        field = {"postprocess.where": "postprocess"}.get(e.field, e.field)
+        field = {"postprocess.where": "postprocess", "postprocess.topdown_pad": "topdown_pad",
+                 "candidates": "segmentation_candidates or vlmaps_candidates"}.get(e.field, e.field)
         raise LSMError(e.detail, field=field) from None
 
 
@@ -212,5 +293,5 @@ def load_queries(path: str | Path, ls: LabelSet) -> tuple[Query, ...]:
     return tuple(out)
 
 
-__all__ = ["PRESETS", "QUERY_SETS", "EvalOptions", "Query", "label_queries", "load_queries", "make_options",
+__all__ = ["CONVENTIONS", "PRESETS", "QUERY_SETS", "Convention", "EvalOptions", "Query", "label_queries", "load_queries", "make_options",
            "query_set", "resolve_options", "validate"]

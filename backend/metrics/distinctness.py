@@ -450,14 +450,30 @@ def separation(w2, matching) -> dict:
             "median_non_matching": med_n, "ratio": ratio}
 
 
-def label_kruskal(label_a, label_b, w2, labels: Sequence[int] | None = None) -> list[dict]:
+ORDERS = ("signed-h", "mannwhitney")  # separability orders of the per-label rows (methods.md §5, §8)
+
+
+def label_kruskal(label_a, label_b, w2, labels: Sequence[int] | None = None, *, order: str = "signed-h",
+                  names: Sequence[str] | None = None, unranked: Sequence[int] = ()) -> list[dict]:
     """Per label l: Kruskal-Wallis H and p between its matching pairs (both sides l) and its
-    non-matching pairs (exactly one side l), scipy.stats.kruskal; sorted by H, most separable
-    first (NaN last), with ``rank`` 1, 2, ... H and p are NaN when a group is empty or every
-    value is equal.
+    non-matching pairs (exactly one side l), scipy.stats.kruskal (NaN when a group is empty or
+    every value is equal), the two medians, ``worse_than_chance`` (the matching median is not below
+    the non-matching median: H has no direction), and ``rank`` (1 = most separable) by ``order``:
+
+    - ``signed-h`` (the paper preset, our reading of the paper): by H, most separable first, but
+      every label that is worse than chance after every other (those by -H: the most clearly worse
+      last); NaN H last of all.
+    - ``mannwhitney`` (the reference code's box plots, methods.md §8): :func:`mannwhitney_order`.
+
+    ``names`` (label names by id) order the reference code's items; ``unranked`` labels get no rank
+    in ``mannwhitney`` (the reference code drops void from its box plots). Rows come in rank order,
+    unranked rows (rank None) last.
     """
     from scipy import stats
 
+    if order not in ORDERS:
+        raise LSMError(f"unknown separability order {order!r}; expected one of {', '.join(ORDERS)}",
+                       field="separability_order")
     la = np.asarray(label_a)
     lb = np.asarray(label_b)
     w = np.asarray(w2, np.float64)
@@ -465,20 +481,53 @@ def label_kruskal(label_a, label_b, w2, labels: Sequence[int] | None = None) -> 
         raise LSMError("label_a, label_b and w2 must have the same shape", field="pairs")
     if labels is None:
         labels = sorted(set(la.tolist()) | set(lb.tolist()))
-    rows = []
+    rows, groups = [], {}
     for lab in labels:
         ia, ib = la == lab, lb == lab
         match = w[ia & ib]
         non = w[ia ^ ib]
+        groups[lab] = (match, non)
         H = p = math.nan
         if match.size and non.size and np.ptp(np.r_[match, non]) > 0:
             res = stats.kruskal(match, non)
             H, p = float(res.statistic), float(res.pvalue)
+        mm = float(np.median(match)) if match.size else math.nan
+        mn = float(np.median(non)) if non.size else math.nan
         rows.append({"label": lab, "n_matching": int(match.size), "n_non_matching": int(non.size),
-                     "median_matching": float(np.median(match)) if match.size else math.nan,
-                     "median_non_matching": float(np.median(non)) if non.size else math.nan,
-                     "H": H, "p": p})
-    rows.sort(key=lambda r: (math.isnan(r["H"]), -r["H"] if not math.isnan(r["H"]) else 0.0))
-    for k, r in enumerate(rows):
-        r["rank"] = k + 1
+                     "median_matching": mm, "median_non_matching": mn, "H": H, "p": p,
+                     "worse_than_chance": bool(mm >= mn) if not (math.isnan(mm) or math.isnan(mn)) else None})
+    if order == "signed-h":
+        def key(r):
+            if math.isnan(r["H"]):
+                return (2, 0.0)
+            return (1, r["H"]) if r["worse_than_chance"] else (0, -r["H"])
+        rows.sort(key=key)
+        for k, r in enumerate(rows):
+            r["rank"] = k + 1
+        return rows
+    key_of = (lambda lab: names[lab]) if names is not None else str
+    ranked = mannwhitney_order({lab: g for lab, g in groups.items() if lab not in set(unranked)}, key_of)
+    rank = {lab: k + 1 for k, lab in enumerate(ranked)}
+    for r in rows:
+        r["rank"] = rank.get(r["label"])
+    rows.sort(key=lambda r: (r["rank"] is None, r["rank"] or 0))
     return rows
+
+
+def mannwhitney_order(groups: Mapping[int, tuple[np.ndarray, np.ndarray]], name_of) -> list[int]:
+    """The reference code's box-plot order (methods.md §8): the labels that have matching pairs, in
+    the order of their names; for each with more than one matching and more than one non-matching
+    value, the one-sided Mann-Whitney U p-value (scipy.stats.mannwhitneyu, alternative "less": the
+    matching W2 are smaller); the items are then taken at the positions that sort those p-values
+    (numpy's argsort). A label without enough values has no p-value, so the positions shift past it
+    and the last labels drop out: the reference code's behaviour, kept (a bug)."""
+    from scipy import stats
+
+    items = sorted((lab for lab, (match, _) in groups.items() if match.size), key=name_of)
+    pvals = []
+    for lab in items:
+        match, non = groups[lab]
+        if match.size <= 1 or non.size <= 1:
+            continue
+        pvals.append(float(stats.mannwhitneyu(match, non, alternative="less").pvalue))
+    return [items[i] for i in np.argsort(np.asarray(pvals, np.float64))]

@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import LSMError
 
 METRICS = ("precision", "recall", "f1", "iou")
+ABSENT = ("skip", "zero", "eps")  # the policies of aggregate() for absent labels and 0/0 ratios
 
 
 # ---------------------------------------------------------------------------------------- validation
@@ -94,6 +95,31 @@ def ratios(tp, fp, fn) -> dict:
             "f1": _div(2 * tp, 2 * tp + fp + fn), "iou": _div(tp, tp + fp + fn)}
 
 
+EPS = 1e-6  # the reference code's denominator offset (absent="eps")
+
+
+def eps_ratios(tp, fp, fn) -> dict:
+    """The reference code's per-label ratios (methods.md §8): P = TP/(TP+FP+1e-6), R = TP/(TP+FN+1e-6),
+    F1 = 2PR/(P+R+1e-6), IoU = TP/(TP+FP+FN+1e-6). Never NaN: a 0/0 is 0 (a label that is absent,
+    or present but never predicted, scores 0 on every metric)."""
+    tp = np.asarray(tp, np.float64)
+    fp = np.asarray(fp, np.float64)
+    fn = np.asarray(fn, np.float64)
+    if np.any(tp < 0) or np.any(fp < 0) or np.any(fn < 0):
+        raise LSMError("confusion counts must be >= 0", field="counts")
+    p = tp / (tp + fp + EPS)
+    r = tp / (tp + fn + EPS)
+    return {"precision": p, "recall": r, "f1": 2 * p * r / (p + r + EPS), "iou": tp / (tp + fp + fn + EPS)}
+
+
+def eps_micro(tp: int, fp: int, fn: int) -> dict:
+    """The reference code's micro averages over summed counts: P, R and IoU with the +1e-6
+    denominators, F1 = 2TP/(2TP+FP+FN) without it (NaN when that is 0/0)."""
+    e = eps_ratios(tp, fp, fn)
+    return {"precision": float(e["precision"]), "recall": float(e["recall"]),
+            "f1": _div(2 * tp, 2 * tp + fp + fn), "iou": float(e["iou"])}
+
+
 def confusion_metrics(pred, truth, evaluated=None) -> dict:
     """Counts (tp, fp, fn, tn) and the four ratios of :func:`ratios` for one (map, query)."""
     c = confusion_counts(pred, truth, evaluated)
@@ -110,15 +136,18 @@ def aggregate(rows: Iterable[Mapping], *, absent: str = "skip", metrics: Sequenc
     - ``absent="skip"`` (paper): only rows with ``n_true > 0`` are used. Macro metric = mean over
       those rows of the row's metric; rows where it is NaN (0/0) are skipped and counted in
       ``n_nan_<metric>``.
-    - ``absent="zero"`` (reference code): rows with ``n_true == 0`` are kept and count as 0 for
-      every metric; NaN rows with a non-empty truth are still skipped and counted.
+    - ``absent="zero"``: rows with ``n_true == 0`` are kept and count as 0 for every metric; NaN
+      rows with a non-empty truth are still skipped and counted.
+    - ``absent="eps"`` (the reference code): every row is kept and its ratios are
+      :func:`eps_ratios` (+1e-6 denominators, so a 0/0 is 0 and nothing is skipped); micro by
+      :func:`eps_micro`.
     - micro: TP, FP, FN summed over the used rows, then the formulas of :func:`ratios`.
 
     Returns ``{"n_rows", "n_absent", <metric> (macro), "micro_<metric>", "n_nan_<metric>", "tp", "fp", "fn"}``;
     a macro mean over no rows is NaN.
     """
-    if absent not in ("skip", "zero"):
-        raise LSMError(f"unknown absent policy {absent!r}; expected 'skip' or 'zero'", field="absent")
+    if absent not in ABSENT:
+        raise LSMError(f"unknown absent policy {absent!r}; expected one of {', '.join(ABSENT)}", field="absent")
     tp, fp, fn, nt = [], [], [], []
     for r in rows:
         tp.append(int(r["tp"]))
@@ -129,7 +158,8 @@ def aggregate(rows: Iterable[Mapping], *, absent: str = "skip", metrics: Sequenc
     tp, fp, fn, nt = (np.asarray(x, np.int64) for x in (tp, fp, fn, nt))
     present = nt > 0
     use = present if absent == "skip" else np.ones(len(nt), bool)
-    per = ratios(tp[use], fp[use], fn[use]) if len(nt) else {k: np.zeros(0) for k in METRICS}
+    per_row = eps_ratios if absent == "eps" else ratios
+    per = per_row(tp[use], fp[use], fn[use]) if len(nt) else {k: np.zeros(0) for k in METRICS}
     out: dict = {"n_rows": int(use.sum()), "n_absent": int((~present).sum())}
     for k in metrics:
         v = np.atleast_1d(np.asarray(per[k], np.float64))
@@ -139,7 +169,7 @@ def aggregate(rows: Iterable[Mapping], *, absent: str = "skip", metrics: Sequenc
         out[k] = float(v[ok].mean()) if ok.any() else math.nan
         out[f"n_nan_{k}"] = int((~ok).sum())
     T, F, N = int(tp[use].sum()), int(fp[use].sum()), int(fn[use].sum())
-    micro = ratios(T, F, N)
+    micro = eps_micro(T, F, N) if absent == "eps" else ratios(T, F, N)
     for k in metrics:
         out[f"micro_{k}"] = micro[k]
     out.update(tp=T, fp=F, fn=N)
@@ -161,7 +191,7 @@ def aggregate_by(rows: Sequence[Mapping], keys: Sequence[str], *, absent: str = 
         agg = aggregate(rs, absent=absent)
         for c in extra_means:
             vals = np.array([float(r[c]) if r.get(c) is not None else math.nan for r in rs
-                             if absent == "zero" or _n_true(r) > 0], np.float64)
+                             if absent != "skip" or _n_true(r) > 0], np.float64)
             vals = vals[~np.isnan(vals)]
             agg[f"mean_{c}"] = float(vals.mean()) if vals.size else math.nan
         out.append({**dict(zip(keys, key)), **agg})

@@ -20,7 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..encoders import TextEncoder, embed_texts
+from ..encoders import TextEncoder, cache_id, embed_texts
+from ..labels import get_templates, readable
 from ..latent_map import LatentMap
 from .options import POSTPROCESS_OPTIONS
 from .params import DEFAULT_MODE, QueryParams
@@ -30,30 +31,38 @@ from .segmentation import SCORE_NAME, SegmentationCache, label_candidates, label
 
 
 # ---------------------------------------------------------------------------------- segmentation
+def _empty(m: LatentMap) -> Scored:
+    """No voxel matches (``unlisted=empty``: the query is not a candidate); every score is 0."""
+    return Scored(np.zeros(m.n, np.float32), np.zeros(m.n, bool))
+
+
 def _segmentation(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
     if cache is not None:
-        hit = cache.query(m, text, encoder, p.templates)
+        hit = cache.query(m, text, encoder, p.templates, p.candidates)
         if hit is not None:
             return Scored(hit.scores, hit.mask, predicted=hit.predicted)
-    lab = label_of(m, text)
+    lab = label_of(m, text, p.candidates)
+    if lab is None and p.unlisted == "empty":
+        return _empty(m)
     extra = [] if lab is not None else [text]
-    pred, cos = segment(m, encoder, templates=p.templates, extra=extra, force_encoder=True, return_scores=True)
-    col = label_candidates(m)[0].index(lab) if not extra else cos.shape[1] - 1
+    pred, cos = segment(m, encoder, templates=p.templates, extra=extra, candidates=p.candidates, force_encoder=True,
+                        return_scores=True)
+    col = label_candidates(m, p.candidates)[0].index(lab) if not extra else cos.shape[1] - 1
     target = lab if not extra else -2
     others = np.delete(cos, col, axis=1)
     return Scored(cos[:, col] - others.max(axis=1), pred == target, predicted=pred)
 
 
 def _segment_once(m: LatentMap, encoder: TextEncoder, p: QueryParams, texts: list[str], cache) -> None:
-    if cache is not None and any(label_of(m, t) is not None for t in texts):
-        cache.predicted(m, encoder, p.templates)
+    if cache is not None and any(label_of(m, t, p.candidates) is not None for t in texts):
+        cache.predicted(m, encoder, p.templates, p.candidates)
 
 
 register_mode(QueryMode(
     "segmentation", "Segmentation",
     "every voxel gets its best-matching label (the query itself competes when it is not a label name); "
-    "matches = voxels labelled with the query", options=("templates",), score_name=SCORE_NAME,
-    compute=_segmentation, prepare=_segment_once))
+    "matches = voxels labelled with the query", options=("templates", "candidates", "unlisted"),
+    score_name=SCORE_NAME, compute=_segmentation, prepare=_segment_once))
 
 
 # ---------------------------------------------------------------------------------- threshold
@@ -75,26 +84,57 @@ register_mode(QueryMode(
 # ---------------------------------------------------------------------------------- vlmaps
 def _vlmaps(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
     if p.negatives == "other":
-        tq, to = embed_texts(encoder, [text, "other"], p.templates)
+        texts = [text, "other"]
+    else:  # "labels": every candidate label name but the query's own, plus "other"
+        lab = label_of(m, text, p.candidates)
+        if lab is None and p.unlisted == "empty":
+            return _empty(m)
+        texts = [text] + [n for i, n in zip(*label_candidates(m, p.candidates)) if i != lab] + ["other"]
+    if p.similarity == "raw-dot":  # the reference code: unrenormalised template means, raw dot products
+        d = m.dot(raw_template_means(encoder, texts, p.templates).T)
+        s = d[:, 0] - d[:, 1:].max(axis=1)
+        raw = np.argmax(d, axis=1) == 0  # ties go to the first candidate, the query
+    elif p.negatives == "other":
+        tq, to = embed_texts(encoder, texts, p.templates)
         # cos(f,q) > cos(f,o)  <=>  f.(q - o) > 0 : one matrix-vector product on raw features
         d = m.dot(tq - to)
         s = d * m.inv_norms
-        raw = d > 0
-    else:  # "labels": every label name but the query's own, plus "other"
-        lab = m.label_set.find(text)
-        neg = [n for i, n in zip(*label_candidates(m)) if i != lab] + ["other"]
-        c = m.cosine(embed_texts(encoder, [text] + neg, p.templates).T)
+        raw = (d > 0) & (m.norms > 0)
+    else:
+        c = m.cosine(embed_texts(encoder, texts, p.templates).T)
         s = c[:, 0] - c[:, 1:].max(axis=1)
-        raw = s > 0  # argmax is q (ties are not q)
-    raw &= m.norms > 0
+        raw = (s > 0) & (m.norms > 0)  # argmax is q (ties are not q)
     return Scored(s, postprocess(m, raw, p.postprocess), raw_mask=raw)
+
+
+def raw_template_means(encoder: TextEncoder, texts: list[str], templates: str) -> np.ndarray:
+    """(K, D) float32: per text, the mean of its unit template embeddings, NOT renormalised (the
+    reference code's text side for ``similarity=raw-dot``; methods.md §8). Label spellings are
+    embedded readably, as :func:`backend.encoders.embed_texts` does."""
+    tpl = get_templates(templates)
+    out = np.empty((len(texts), encoder.dim), np.float32)
+    key = cache_id(encoder)
+    todo = [t for t in dict.fromkeys(texts) if (key, templates, t) not in _RAW_MEANS]
+    if todo:
+        v = np.asarray(encoder.encode([f.format(readable(t)) for t in todo for f in tpl]), np.float64)
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        if len(_RAW_MEANS) > 4096:  # a bounded cache (free-text queries are unbounded)
+            _RAW_MEANS.clear()
+        for t, mean in zip(todo, v.reshape(len(todo), len(tpl), -1).mean(axis=1)):
+            _RAW_MEANS[(key, templates, t)] = mean.astype(np.float32)
+    for i, t in enumerate(texts):
+        out[i] = _RAW_MEANS[(key, templates, t)]
+    return out
+
+
+_RAW_MEANS: dict[tuple, np.ndarray] = {}  # (encoder cache id, template set, text) -> unrenormalised mean
 
 
 register_mode(QueryMode(
     "vlmaps", "VLMaps",
     "matches = voxels more similar to the query than to the negatives, then the VLMaps post-processing",
-    options=("templates", "negatives") + POSTPROCESS_OPTIONS, score_name="cos(q) - max cos(negatives)",
-    compute=_vlmaps))
+    options=("templates", "negatives", "candidates", "unlisted", "similarity") + POSTPROCESS_OPTIONS,
+    score_name="cos(q) - max cos(negatives)", compute=_vlmaps))
 
 
 # ---------------------------------------------------------------------------------- relevancy

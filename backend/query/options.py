@@ -18,7 +18,7 @@ import numpy as np
 
 from ..encoders import check_texts
 from ..errors import LSMError
-from ..labels import template_sets
+from ..labels import CANDIDATE_SETS, template_sets
 
 TYPES = ("choice", "float", "bool", "texts")
 
@@ -163,6 +163,7 @@ TRUNCATE = 3.0
 DILATION_ITERATIONS = 1
 VLMAPS_CELL = 0.05
 WHERE = ("3d", "3d-dense", "topdown", "none")  # the ways of postprocess.where, the first the default
+CANDIDATES = CANDIDATE_SETS  # the candidate label sets (methods.md §2.2, §2.3), the first the default
 
 OPTIONS: tuple[Option, ...] = (
     Option("templates", "choice", "none", "Templates", "prompt template set averaged into the text embedding",
@@ -170,12 +171,29 @@ OPTIONS: tuple[Option, ...] = (
     Option("threshold", "float", 0.25, "Threshold",
            "mask = cosine similarity >= tau", min=-1.0, max=1.0, step=0.005),
     Option("negatives", "choice", "other", "Negatives",
-           "compare against 'other', or against every label name plus 'other'", choices=("other", "labels")),
+           "compare against 'other', or against every candidate label name plus 'other'", choices=("other", "labels")),
+    Option("candidates", "choice", CANDIDATES[0], "Candidate labels",
+           "the label names that compete in segmentation and in vlmaps with negatives 'labels': mpcat40 (the 40 "
+           "labels wall..misc), mpcat40+void (all 42 ids, void and unlabeled included, as the reference code's "
+           "segmentation), mp3dcat38 (the 38 names wall..clothes of the reference code's VLMaps benchmark)",
+           choices=CANDIDATES),
+    Option("unlisted", "choice", "compete", "Query not a candidate",
+           "a query that is not one of the candidate labels: compete (it joins the candidates) or empty (no voxel "
+           "matches, as the reference code's category lookup for void, objects, misc and unlabeled)",
+           choices=("compete", "empty")),
+    Option("similarity", "choice", "cosine", "Similarity (vlmaps)",
+           "cosine: template embeddings averaged and renormalised, cosine scores; raw-dot: averaged without "
+           "renormalising and scored by the raw dot product with the stored feature, ties to the first candidate "
+           "(the reference code)", choices=("cosine", "raw-dot")),
     Option("postprocess.where", "choice", WHERE[0], "Post-processing",
            "3d: on the occupied voxels (blur normalised by occupancy, sizes in metres: one-voxel-thick surfaces "
            "survive); 3d-dense: on the dense grid around the mask with the reference code's sizes in cells "
            "(before issue 14); topdown: in 2D over height, as the reference code; none", choices=WHERE,
            cli="postprocess"),
+    Option("postprocess.topdown_pad", "bool", True, "Pad top-down image",
+           "topdown: pad the image with zeros before the steps (off: the image is the occupied box cropped with no "
+           f"padding, as the reference code, so closing erases whatever lies within {CLOSING_ITERATIONS} cells of "
+           "its border)", cli="topdown-pad"),
     Option("postprocess.closing", "bool", True, "Closing",
            f"binary closing with the 6-connected cross (3d: 'Closing size' in metres; 3d-dense, topdown: "
            f"{CLOSING_ITERATIONS} iterations)", cli="closing"),

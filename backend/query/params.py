@@ -32,6 +32,7 @@ class PostProcess:
     ``dilation_iterations``). ``truncate`` (kernel radius in sigmas) is shared."""
 
     where: str = option("postprocess.where").default
+    topdown_pad: bool = option("postprocess.topdown_pad").default
     closing: bool = option("postprocess.closing").default
     closing_m: float = option("postprocess.closing_m").default
     blur: bool = option("postprocess.blur").default
@@ -115,6 +116,9 @@ class QueryParams:
     templates: str = option("templates").default
     threshold: float = option("threshold").default
     negatives: str = option("negatives").default
+    candidates: str = option("candidates").default
+    unlisted: str = option("unlisted").default
+    similarity: str = option("similarity").default
     postprocess: PostProcess = PostProcess()
     relevancy_negatives: tuple[str, ...] = option("relevancy_negatives").default
     temperature: float = option("temperature").default

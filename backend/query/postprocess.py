@@ -14,7 +14,9 @@ Where the steps run (``PostProcess.where``):
 - ``3d-dense``: the same steps on the dense grid around the mask with the reference code's sizes
   in cells (the behaviour before issue 14; empty cells count as unmatched, which erases surfaces
   one voxel thick).
-- ``topdown``: pooled over height and processed as an image, as the reference code does.
+- ``topdown``: pooled over height and processed as an image, as the reference code does; with
+  ``topdown_pad`` off the image is the occupied box with no padding (the reference code's crop), so
+  closing erodes whatever lies within its iterations of the border.
 """
 
 from __future__ import annotations
@@ -73,8 +75,11 @@ def postprocess(m: LatentMap, mask: np.ndarray, pp: PostProcess) -> np.ndarray:
         shape2 = tuple(int(x) for x in loc[:, :2].max(axis=0) + 1)
         img = np.zeros(shape2, dtype=bool)
         np.logical_or.at(img, (loc[:, 0], loc[:, 1]), mask)
-        reach = _dense_reach(st)
-        out = _grid_ops(np.pad(img, reach), st, pp.truncate)[reach:-reach, reach:-reach]
+        if pp.topdown_pad:
+            reach = _dense_reach(st)
+            out = _grid_ops(np.pad(img, reach), st, pp.truncate)[reach:-reach, reach:-reach]
+        else:  # the reference code: the occupied box with no padding; the blur in float64, reflected at the border
+            out = _grid_ops(img, st, pp.truncate, dtype=np.float64)
         return out[loc[:, 0], loc[:, 1]]
     raise LSMError(f"unknown postprocess {pp.where!r}; expected 3d, 3d-dense, topdown or none", field="postprocess")
 
@@ -417,17 +422,18 @@ def _erode(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _grid_ops(g: np.ndarray, st: Steps, truncate: float) -> np.ndarray:
-    """Closing -> Gaussian blur -> > 0.5 -> dilation on a dense boolean grid whose mask lies at
-    least ``_dense_reach(st)`` cells inside its border. Closing and dilation use the cross
-    structuring element via array shifts (the same as scipy.ndimage's binary ops); the blur is
-    scipy.ndimage.gaussian_filter."""
+def _grid_ops(g: np.ndarray, st: Steps, truncate: float, dtype=np.float32) -> np.ndarray:
+    """Closing -> Gaussian blur -> > 0.5 -> dilation on a dense boolean grid, cells beyond it
+    counting as False (on a grid whose mask lies at least ``_dense_reach(st)`` cells inside its
+    border nothing is lost). Closing and dilation use the cross structuring element via array
+    shifts (the same as scipy.ndimage's binary ops with border value 0); the blur is
+    scipy.ndimage.gaussian_filter (its default reflecting border) in ``dtype``."""
     for _ in range(st.closing):
         g = _dilate(g)
     for _ in range(st.closing):
         g = _erode(g)
     if st.sigma > 0:
-        b = ndimage.gaussian_filter(g.astype(np.float32), sigma=st.sigma, truncate=truncate)
+        b = ndimage.gaussian_filter(g.astype(dtype), sigma=st.sigma, truncate=truncate)
         g = b > 0.5 if st.threshold else b > 0
     for _ in range(st.dilation):
         g = _dilate(g)

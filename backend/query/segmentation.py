@@ -1,7 +1,8 @@
 """Open-vocabulary segmentation of a map (methods.md §2.3) and the cache of it.
 
-The predicted labels do not depend on the query when the query is a label name (argmax over L'),
-so a map is segmented once per (encoder, template set) and every label query is a comparison:
+The predicted labels do not depend on the query when the query is a candidate label name (argmax
+over the candidate set: L' by default, all 42 ids as the reference code), so a map is segmented once
+per (encoder, template set, candidate set) and every label query is a comparison:
 :class:`SegmentationCache`, used by ``lsm eval`` and the dashboard. Free-text queries add
 themselves as a candidate and are segmented on their own.
 """
@@ -16,36 +17,38 @@ from typing import Sequence
 import numpy as np
 
 from ..encoders import TextEncoder, cache_id, check_compatible, check_texts, embed_texts
-from ..labels import UNLABELED, VOID
+from ..labels import candidate_ids
 from ..latent_map import LatentMap
 from .registry import QueryResult
 
 SCORE_NAME = "cos(q) - max cos(other labels)"
 
 
-def label_candidates(m: LatentMap) -> tuple[list[int], list[str]]:
-    """Ids and raw names of the label set without void/unlabeled (L' of methods.md §2.3)."""
+def label_candidates(m: LatentMap, candidates: str = "mpcat40") -> tuple[list[int], list[str]]:
+    """Ids and raw names of a candidate label set (default L' of methods.md §2.3: no void/unlabeled)."""
     ls = m.label_set
-    ids = ls.query_ids
+    ids = candidate_ids(ls, candidates)
     return ids, [ls.names[i] for i in ids]
 
 
-def label_of(m: LatentMap, text: str) -> int | None:
-    """The id of ``text`` in L' when it is a label name there, else None (free text)."""
+def label_of(m: LatentMap, text: str, candidates: str = "mpcat40") -> int | None:
+    """The id of ``text`` when it is a label name of the candidate set, else None (free text, or a
+    label that is not a candidate)."""
     lab = m.label_set.find(text)
-    return None if lab is None or lab in (VOID, UNLABELED) else lab
+    return lab if lab is not None and lab in candidate_ids(m.label_set, candidates) else None
 
 
 def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extra: Sequence[str] = (),
-            force_encoder: bool = False, return_scores: bool = False):
-    """Predicted label id per voxel: argmax over L' (plus ``extra`` free texts, ids -2, -3, ...).
+            candidates: str = "mpcat40", force_encoder: bool = False, return_scores: bool = False):
+    """Predicted label id per voxel: argmax over the ``candidates`` (plus ``extra`` free texts, ids
+    -2, -3, ...; ties go to the first candidate, as numpy's argmax).
 
     One GEMM for all candidates; the per-voxel norm does not change an argmax, so raw features
     are used directly. Zero feature vectors get -1 (no prediction).
     Returns ``pred`` (N,) int16, or ``(pred, cos)`` with cos (N, K) float32 if ``return_scores``.
     """
     check_compatible(m.meta.encoder, m.dim, encoder, force=force_encoder, map_name=str(m.path or m.name))
-    ids, names = label_candidates(m)
+    ids, names = label_candidates(m, candidates)
     texts = names + list(extra)
     cand_ids = np.array(ids + [-2 - k for k in range(len(extra))], dtype=np.int16)
     t = embed_texts(encoder, texts, templates)
@@ -84,7 +87,7 @@ class _Entry:
 
 
 class SegmentationCache:
-    """Thread-safe LRU of map segmentations keyed by (map, encoder id, template set).
+    """Thread-safe LRU of map segmentations keyed by (map, encoder id, template set, candidate set).
 
     :meth:`query` answers a label-name query in segmentation mode from the cached segmentation
     (the same result as running the mode: same ``segment`` call, same scores) and returns None
@@ -105,15 +108,16 @@ class SegmentationCache:
         with self._lock:
             self._entries.clear()
 
-    def _entry(self, m: LatentMap, encoder: TextEncoder, templates: str) -> _Entry:
-        key = (id(m), cache_id(encoder), templates)
+    def _entry(self, m: LatentMap, encoder: TextEncoder, templates: str, candidates: str) -> _Entry:
+        key = (id(m), cache_id(encoder), templates, candidates)
         with self._lock:
             hit = self._entries.get(key)
             if hit is not None and hit.map_ref() is m:
                 self._entries.move_to_end(key)
                 return hit
         # the encoder's id is the caller's check (a mode checks it); the dimension is checked here
-        pred, cos = segment(m, encoder, templates=templates, force_encoder=True, return_scores=True)
+        pred, cos = segment(m, encoder, templates=templates, candidates=candidates, force_encoder=True,
+                            return_scores=True)
         entry = _Entry(m, pred, cos)
         with self._lock:
             self._entries[key] = entry
@@ -122,20 +126,23 @@ class SegmentationCache:
                 self._entries.popitem(last=False)
         return entry
 
-    def predicted(self, m: LatentMap, encoder: TextEncoder, templates: str = "none") -> np.ndarray:
+    def predicted(self, m: LatentMap, encoder: TextEncoder, templates: str = "none",
+                  candidates: str = "mpcat40") -> np.ndarray:
         """(N,) int16 predicted label id of every voxel (-1: zero feature vector)."""
-        return self._entry(m, encoder, templates).pred
+        return self._entry(m, encoder, templates, candidates).pred
 
-    def query(self, m: LatentMap, text: str, encoder: TextEncoder, templates: str = "none") -> QueryResult | None:
-        """The segmentation-mode result of a label-name query, or None when ``text`` is free text."""
+    def query(self, m: LatentMap, text: str, encoder: TextEncoder, templates: str = "none",
+              candidates: str = "mpcat40") -> QueryResult | None:
+        """The segmentation-mode result of a candidate label-name query, or None when ``text`` is
+        not a candidate (free text, or a label outside the candidate set)."""
         (text,) = check_texts([text])
-        lab = label_of(m, text)
+        lab = label_of(m, text, candidates)
         if lab is None:
             return None
-        entry = self._entry(m, encoder, templates)
+        entry = self._entry(m, encoder, templates, candidates)
         arg1, best1, best2 = entry.best_two()
-        col = label_candidates(m)[0].index(lab)
+        col = label_candidates(m, candidates)[0].index(lab)
         others = np.where(arg1 == col, best2, best1)
         s = entry.cos_t[col] - others  # float32 like the cosines
         return QueryResult(text, "segmentation", s, entry.pred == lab, SCORE_NAME, predicted=entry.pred,
-                           options={"templates": templates})
+                           options={"templates": templates, "candidates": candidates})
