@@ -10,6 +10,7 @@ import argparse
 from app.progress import progress_bar
 from backend.errors import LSMError
 from backend.evaluation import PRESETS, QUERY_SETS, EvalOptions
+from backend.io.atomic import check_target
 from backend.query import mode_names, option
 
 
@@ -90,9 +91,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     if args.jobs < 1:
         raise LSMError(f"--jobs must be >= 1, got {args.jobs}", field="--jobs")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise LSMError("expected a directory for the results", path=out, field="--out")
+    out = check_target(args.out, field="--out", directory=True, probe=True)  # before the work, not after it
     paths = find_maps(args.maps)
     maps = [read_map(probe(p), mmap=True) for p in paths]
     queries = args.queries

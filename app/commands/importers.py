@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 
 from backend.errors import LSMError
+from backend.io.atomic import check_target
 from backend.io.importers import IMPORTERS, Importer, Param, get_importer
 from backend.io.native import SUFFIX, write_map
 from backend.io.probe import probe
@@ -68,7 +69,7 @@ def _check_out(out: str) -> Path:
     path = Path(out)
     if not path.name.endswith(SUFFIX):
         raise LSMError(f"expected an output file name ending in {SUFFIX}", path=path, field="-o")
-    return path
+    return check_target(path, field="-o", probe=True)  # a bad output path fails before the import, not after it
 
 
 def run(args: argparse.Namespace) -> int:

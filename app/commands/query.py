@@ -12,6 +12,7 @@ from backend.encoders import resolve_encoder
 from backend.errors import LSMError
 from backend.io import load_map
 from backend.io.probe import probe
+from backend.io.atomic import atomic_path, check_target
 from backend.io.export import export_points
 from backend.jsonsafe import clean
 from backend import query
@@ -44,6 +45,8 @@ def run(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix not in (".npy", ".ply"):
         raise LSMError("expected a .npy or .ply output file", path=out, field="--out")
+    if out is not None:
+        check_target(out, field="--out", probe=True)  # a bad output path fails before the work, not after it
     m = load_map(probe(args.map))
     enc = resolve_encoder(m, args.encoder, force=args.force_encoder)
     res = query.run(m, params, enc, force_encoder=args.force_encoder)
@@ -56,9 +59,7 @@ def run(args) -> int:
 
         metrics = clean(confusion_metrics(res.mask, truth.truth, truth.evaluated))
     if out is not None and out.suffix == ".npy":
-        from backend.io.atomic import atomic_path
-
-        with atomic_path(out, suffix=".npy") as tmp:
+        with atomic_path(out, suffix=".npy", field="--out") as tmp:
             np.save(tmp, res.mask)
     elif out is not None:
         from app.viewer.colours import MATCH, NON_MATCH

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from app.progress import progress_bar
+from backend.io.atomic import check_target
 from backend.samples import METHODS, generate_samples
 
 
@@ -37,6 +38,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    check_target(args.out, field="--out", directory=True, make=True, probe=True)
     t0 = time.perf_counter()
     with progress_bar("samples", enabled=False if args.quiet else None) as progress:
         rows = generate_samples(args.out, houses=args.houses, cell_size=args.cell_size, seed=args.seed,

@@ -173,10 +173,14 @@ def build(session: Session, kind: str, *, render: Callable[[], np.ndarray] | Non
     raise LSMError(f"unknown export kind {kind!r}; expected one of {', '.join(KINDS)}", field="kind")
 
 
-def save(folder: Path, stem: str, kind: str, data: bytes) -> Path:
-    """Write ``data`` as ``<folder>/<stem>.<kind>`` atomically; the name cannot leave the folder."""
+def save(folder: Path, stem: str, kind: str, data: bytes, *, overwrite: bool = True) -> Path:
+    """Write ``data`` as ``<folder>/<stem>.<kind>`` atomically; the name cannot leave the folder.
+
+    ``overwrite=False``: refuse (LSMError, 409) if the file exists, decided by the publishing
+    ``os.link`` itself (``backend.io.atomic``), so a file that appears meanwhile is never replaced.
+    """
     target = (Path(folder) / f"{stem}.{kind}").resolve()
     if target.parent != Path(folder).resolve():
         raise LSMError(f"invalid name {stem!r}", field="name")
-    write_bytes_atomic(target, data)
+    write_bytes_atomic(target, data, no_clobber=not overwrite, field="name")
     return target

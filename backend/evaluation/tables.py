@@ -16,7 +16,6 @@ import math
 import os
 import platform
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -26,8 +25,7 @@ import scipy
 import torch
 
 from .. import __version__
-from ..errors import LSMError
-from ..io.atomic import atomic_path
+from ..io.atomic import atomic_path, check_target, follow_umask, make_temp
 from ..jsonsafe import clean
 from .options import EvalOptions
 
@@ -157,10 +155,8 @@ def write_results(result: EvalResult, out_dir: str | Path) -> list[Path]:
     Every file is written under a temporary name and renamed, so an interruption never leaves a
     partial file under a real name.
     """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise LSMError("expected a directory for the results", path=out, field="--out")
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_target(out_dir, field="--out", directory=True)
+    out.mkdir(exist_ok=True)
     written = []
     for name, fname in FILES.items():
         target = out / fname
@@ -183,24 +179,22 @@ def write_results(result: EvalResult, out_dir: str | Path) -> list[Path]:
 @contextlib.contextmanager
 def staged_output(out_dir: str | Path):
     """A temporary folder beside ``out_dir`` for the files of a run: on success its files are
-    moved into ``out_dir`` (each rename atomic) and the folder removed; on any error or Ctrl-C
-    the folder is removed and ``out_dir`` is untouched."""
+    moved into ``out_dir`` (each rename atomic, each file with the umask's mode) and the folder
+    removed; on any error or Ctrl-C the folder is removed and ``out_dir`` is untouched.
+
+    The folder is ``.{out}.{pid}.{random}.tmp`` (``backend.io.atomic.make_temp``): a run that was
+    killed leaves it behind, and the next run into the same ``out_dir`` removes it."""
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise LSMError("expected a directory for the results", path=out, field="--out")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    tmp = make_temp(out, directory=True, field="--out")
     try:
         yield tmp
-        out.mkdir(parents=True, exist_ok=True)
+        out.mkdir(exist_ok=True)
         for src in sorted(tmp.rglob("*")):
             if src.is_dir():
                 (out / src.relative_to(tmp)).mkdir(parents=True, exist_ok=True)
-        umask = os.umask(0)
-        os.umask(umask)
         for src in sorted(tmp.rglob("*")):
             if src.is_file():
-                os.chmod(src, 0o666 & ~umask)  # temporary files are private; results are not
+                follow_umask(src)  # temporary files are private; results are not
                 os.replace(src, out / src.relative_to(tmp))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
