@@ -228,9 +228,11 @@ def _box_stats(v: np.ndarray) -> dict:
 
 def label_boxplots(pairs, inter_summary: Sequence[Mapping], *, method: str | None = None, encoder: str | None = None,
                    simulated: bool = False, n_marked: int = 10) -> go.Figure:
-    """Per-label box plots of matching (orange) and non-matching (blue) W2 on a log axis, labels
-    sorted by Kruskal-Wallis H (most separable first), outliers hidden (whiskers 1.5 IQR), the
-    ``n_marked`` most (triangle up) and least (triangle down) frequent labels marked.
+    """Per-label box plots of matching (orange) and non-matching (blue) W2 on a log axis, labels in
+    the order of the rows' ``rank`` (computed once by the backend: the run's separability order,
+    methods.md §5; unranked labels last), outliers hidden (whiskers 1.5 IQR), the ``n_marked`` most
+    (triangle up) and least (triangle down) frequent labels marked, and the labels that are worse
+    than chance (``worse_than_chance``: matching median not below non-matching) marked with a cross.
     Defaults to the first (method, encoder) group."""
     p = _pair_columns(pairs)
     label_rows = [r for r in inter_summary if r.get("kind") == "label"]
@@ -275,10 +277,15 @@ def label_boxplots(pairs, inter_summary: Sequence[Mapping], *, method: str | Non
         fig.add_trace(go.Scatter(x=least, y=[ymax * 2.2] * len(least), mode="markers",
                                  name=f"{k} least frequent labels",
                                  marker=dict(symbol="triangle-down", size=10, color="#b91c1c")))
+    worse = [str(r["label"]) for r in rows if r.get("worse_than_chance") is True]
+    if worse:
+        fig.add_trace(go.Scatter(x=worse, y=[ymax * 1.5] * len(worse), mode="markers",
+                                 name="worse than chance (matching median not below non-matching)",
+                                 marker=dict(symbol="x", size=10, color="#7c2d12")))
     lo = float(w[w > 0].min()) if np.any(w > 0) else 1.0
     tv, tt = _log_ticks(lo, ymax)
     fig.update_layout(boxmode="group", yaxis=dict(type="log", title="squared W2 distance", tickvals=tv, ticktext=tt),
-                      xaxis=dict(title="label (sorted by Kruskal-Wallis H, most separable first)",
+                      xaxis=dict(title="label (most separable first, in the run's separability order)",
                                  categoryorder="array", categoryarray=labels, tickangle=-60,
                                  tickvals=labels, ticktext=[f"{lab.replace('_', ' ')}" for lab in labels]),
                       legend=dict(orientation="h", y=1.08, x=1, xanchor="right"))
