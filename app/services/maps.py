@@ -77,6 +77,13 @@ def _map_id(path: Path, taken: set[str]) -> str:
     return cand
 
 
+def _without_folder(message: str, path: Path) -> str:
+    """``message`` with the folder of ``path`` left out (the API shows file names, never folders)."""
+    for folder in {str(path.parent), str(path.resolve().parent)}:
+        message = message.replace(folder + "/", "")
+    return message
+
+
 def labels_payload(label_set: str = "mpcat40") -> dict:
     """The label set as the page shows it: names, readable names, colours, which are real classes."""
     ls = get_label_set(label_set)
@@ -155,8 +162,8 @@ class MapCatalogue:
             try:
                 mid = _map_id(p, set(self.infos))
                 self.infos[mid] = MapInfo(mid, read_header(probe(p)))
-            except LSMError as e:  # listed as broken, by file name (no folders in responses)
-                self.load_errors.append(str(e).replace(e.path, Path(e.path).name) if e.path else str(e))
+            except LSMError as e:  # listed as broken with its reason, by file name (no folders in responses)
+                self.load_errors.append(_without_folder(str(e), p))
         if not self.infos:
             raise LSMError("none of the given files is a readable map: " + "; ".join(self.load_errors))
         self.encoders = Encoders(encoder_id=encoder_id, force_encoder=force_encoder, on_change=on_change)
@@ -164,12 +171,15 @@ class MapCatalogue:
         self._recent: OrderedDict[str, LatentMap] = OrderedDict()  # strong references, LRU
         self._alive: "weakref.WeakValueDictionary[str, LatentMap]" = weakref.WeakValueDictionary()
         self._file_locks = {mid: threading.Lock() for mid in self.infos}
+        self._broken: set[str] = set()  # maps whose header read but whose data did not (LSMError)
         self._label_emb: dict[tuple[str, str, str], np.ndarray] = {}
         self._on_change = on_change
 
     @property
     def first_id(self) -> str:
-        return next(iter(self.infos))
+        """The map a new session shows: the first one not known to be unreadable."""
+        with self.lock:
+            return next((mid for mid in self.infos if mid not in self._broken), next(iter(self.infos)))
 
     @property
     def encoder_id(self) -> str | None:
@@ -198,7 +208,12 @@ class MapCatalogue:
             with self.lock:
                 m = self._alive.get(map_id)
             if m is None:
-                m = read_map(probe(info.path))  # probed again only if the file changed since start-up
+                try:
+                    m = read_map(probe(info.path))  # probed again only if the file changed since start-up
+                except LSMError:
+                    with self.lock:
+                        self._broken.add(map_id)
+                    raise
                 _ = m.offset  # the voxel lookup, built once here rather than in the first query
             with self.lock:
                 self._alive[map_id] = m
@@ -237,16 +252,29 @@ class MapCatalogue:
             self.encoders.start(enc_id)
 
     def warm(self, map_id: str | None = None) -> None:
-        """Read the first map and prepare what its first queries need (label embeddings, segmentation)."""
-        map_id = map_id or self.first_id
-        try:
-            m = self.get(map_id)
-            enc = self.encoder_for(m)
-            self.label_embeddings(m, enc, "none")
-            self.segmentation.predicted(m, enc, "none")
-        except Exception as e:  # noqa: BLE001 - reported via /api/status
-            with self.lock:
-                self.load_errors.append(f"{map_id}: {e}")
+        """Read the first map and prepare what its first queries need (label embeddings, segmentation).
+
+        Without ``map_id``: the first map whose data can be read (one that cannot is listed in
+        ``load_errors`` and is no longer the map new sessions show)."""
+        for mid in [map_id] if map_id else list(self.infos):
+            if mid in self._broken:
+                continue
+            try:
+                m = self.get(mid)
+            except Exception as e:  # noqa: BLE001 - reported via /api/status
+                self._warm_error(mid, e)
+                continue
+            try:
+                enc = self.encoder_for(m)
+                self.label_embeddings(m, enc, "none")
+                self.segmentation.predicted(m, enc, "none")
+            except Exception as e:  # noqa: BLE001 - reported via /api/status
+                self._warm_error(mid, e)
+            return
+
+    def _warm_error(self, map_id: str, e: Exception) -> None:
+        with self.lock:
+            self.load_errors.append(f"{map_id}: {_without_folder(str(e), self.infos[map_id].path)}")
 
     def status(self) -> dict:
         with self.lock:

@@ -32,9 +32,9 @@ from pathlib import Path
 
 from ..errors import LSMError
 
-__all__ = ["probe", "DEFAULT_TIMEOUT", "is_hdf5"]
+__all__ = ["probe", "probe_timeout", "DEFAULT_TIMEOUT", "is_hdf5"]
 
-DEFAULT_TIMEOUT = 15.0  # s per file; a healthy map answers in milliseconds
+DEFAULT_TIMEOUT = 15.0  # s per file (env LSM_PROBE_TIMEOUT); a healthy map answers in milliseconds
 START_TIMEOUT = 120.0  # s for the child to start (it imports numpy and h5py; slow on a busy machine)
 CHILD = Path(__file__).with_name("probe_child.py")
 SIGNATURE = b"\x89HDF\r\n\x1a\n"
@@ -148,9 +148,24 @@ _PROBER = _Prober()
 atexit.register(_PROBER.close)
 
 
-def probe(path: str | Path, *, timeout: float = DEFAULT_TIMEOUT) -> Path:
-    """``path`` as a Path once a child process has opened it within ``timeout`` seconds; else
-    :class:`LSMError` naming the file. Cheap after the first call for the same file content."""
+def probe_timeout() -> float:
+    """Seconds a file may take to open: env ``LSM_PROBE_TIMEOUT``, default :data:`DEFAULT_TIMEOUT`."""
+    raw = os.environ.get("LSM_PROBE_TIMEOUT", "").strip()
+    if not raw:
+        return DEFAULT_TIMEOUT
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not v > 0:
+        raise LSMError(f"expected a positive number of seconds, got {raw!r}", field="LSM_PROBE_TIMEOUT")
+    return v
+
+
+def probe(path: str | Path, *, timeout: float | None = None) -> Path:
+    """``path`` as a Path once a child process has opened it within ``timeout`` seconds (default
+    :func:`probe_timeout`); else :class:`LSMError` naming the file. Cheap after the first call for
+    the same file content."""
     path = Path(path)
-    _PROBER.probe(path, float(timeout))
+    _PROBER.probe(path, probe_timeout() if timeout is None else float(timeout))
     return path

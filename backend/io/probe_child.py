@@ -93,7 +93,21 @@ def touch(path: str) -> None:
         _group(h, 1, [MAX_OBJECTS])
 
 
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this child when its parent dies (a child stuck in a loop would spin on)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() == 1:  # the parent died before prctl
+        sys.exit(0)
+
+
 def main() -> None:
+    _die_with_parent()
     out = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # anything the library prints goes to stderr, never into the answers
     out.write("ready\n")
