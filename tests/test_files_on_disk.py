@@ -91,7 +91,7 @@ def bad_path(tmp_path: Path, case: str, name: str) -> tuple[Path, str]:
     ro = _unwritable(tmp_path)
     if case == "unwritable":
         return ro / name, "cannot"
-    return ro / "new" / name, "cannot make the folder"
+    return ro / "new" / name, "cannot make its folder"
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -384,3 +384,21 @@ def test_sigkill_eval_leaves_no_results(killed_samples, tmp_path):
 
     assert sorted(p.name for p in res.iterdir()) == sorted([*FILES.values(), "summary.json", "report.html"])
     assert json.loads((res / "summary.json").read_text())["maps"]
+
+
+def test_server_export_into_a_bad_folder_is_a_4xx_json(tmp_path):
+    """POST /api/export when the export folder cannot be made: one 4xx JSON line, no absolute path."""
+    import httpx
+
+    from tests._server import make_room_set, running_dashboard, session_headers
+
+    maps = make_room_set(tmp_path / "maps")
+    (tmp_path / "afile").write_bytes(b"x")
+    with running_dashboard([maps[0].parent], export_dir=tmp_path / "afile" / "exports") as d:
+        with httpx.Client(base_url=d.url, timeout=120, headers=session_headers()) as c:
+            for kind in ("csv", "json", "ply"):
+                r = c.post("/api/export", json={"kind": kind, "name": "run1"})
+                assert 400 <= r.status_code < 500, (r.status_code, r.text)
+                body = r.json()
+                assert body["field"] == "name" and "afile is a file" in body["error"], body
+                assert str(tmp_path) not in r.text and len(body["error"].splitlines()) == 1

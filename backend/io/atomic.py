@@ -12,7 +12,9 @@ eval results), so the rules live once:
   pid is no longer alive. They start with a dot and end in ``.tmp`` (or the writer's own suffix after
   it), so no reader or catalogue of ``*.lsm.h5`` files picks one up as a result;
 - ``no_clobber=True`` publishes with ``os.link`` (fails if the target exists: 409), never a check
-  then a write.
+  then a write;
+- per-user caches live in :func:`user_cache_dir`, in folders only the user can write
+  (:func:`private_dir`), never in a predictable shared temporary path.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import errno
 import os
 import re
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -29,7 +32,7 @@ from typing import Iterator
 from ..errors import LSMError
 
 __all__ = ["atomic_path", "write_bytes_atomic", "write_text_atomic", "check_target", "make_temp",
-           "remove_stale_temps", "follow_umask", "current_umask"]
+           "remove_stale_temps", "follow_umask", "current_umask", "user_cache_dir", "private_dir"]
 
 # mkstemp / mkdtemp random part: 8 characters of [a-z0-9_]
 _TEMP_RE = r"\.{name}\.(\d+)\.[a-z0-9_]{{8}}\.tmp(?:\.[A-Za-z0-9]+)?"
@@ -61,6 +64,7 @@ def check_target(target: str | Path, *, field: str | None = None, directory: boo
                  make: bool = False, probe: bool = False) -> Path:
     """Check that ``target`` can be written (made a file, or with ``directory`` a folder) and make
     its parent folder (``make``: and the folder ``target`` itself); returns ``target`` as a Path.
+    Messages name ``target`` (the server shows its file name only) and no other path.
     ``probe``: also create and remove a temporary file where the output will be made (permission
     bits do not tell everything: root, read-only mounts, sysfs); commands use it to fail before
     their work, not after it. Raises one LSMError line naming the path."""
@@ -76,27 +80,26 @@ def check_target(target: str | Path, *, field: str | None = None, directory: boo
     for p in (parent, *parent.parents):  # the first existing ancestor must be a folder
         if p.exists():
             if not p.is_dir():
-                raise LSMError(f"cannot make the folder: {p} is a file", path=target, field=field)
+                raise LSMError(f"cannot make its folder: {p.name} is a file", path=target, field=field)
             break
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise LSMError(f"cannot make the folder {parent} ({_why(e)})", path=target, field=field) from None
+        raise LSMError(f"cannot make its folder ({_why(e)})", path=target, field=field) from None
     if directory and make:
         try:
             target.mkdir(exist_ok=True)
         except OSError as e:
             raise LSMError(f"cannot make the folder ({_why(e)})", path=target, field=field) from None
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise LSMError(f"cannot write in {parent} (not writable)", path=target, field=field)
+        raise LSMError("cannot write in its folder (not writable)", path=target, field=field)
     if probe:
         where = target if directory and make else parent
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=where)
-            os.close(fd)
-            os.unlink(tmp)
+        try:  # an unnamed file (O_TMPFILE) where supported: a kill leaves nothing behind
+            tempfile.TemporaryFile(prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=where).close()
         except OSError as e:
-            raise LSMError(f"cannot write in {where} ({_why(e)})", path=target, field=field) from None
+            raise LSMError(f"cannot write in {'it' if where == target else 'its folder'} ({_why(e)})", path=target,
+                           field=field) from None
     return target
 
 
@@ -150,7 +153,7 @@ def make_temp(target: str | Path, suffix: str = "", *, directory: bool = False, 
         os.close(fd)
         return Path(tmp)
     except OSError as e:
-        raise LSMError(f"cannot write in {target.parent} ({_why(e)})", path=target, field=field) from None
+        raise LSMError(f"cannot write in its folder ({_why(e)})", path=target, field=field) from None
 
 
 def _publish(tmp: Path, target: Path, *, no_clobber: bool, field: str | None) -> None:
@@ -216,3 +219,49 @@ def write_text_atomic(target: str | Path, text: str, *, no_clobber: bool = False
                       field: str | None = None) -> Path:
     """Write ``text`` as UTF-8 to ``target`` atomically (see :func:`atomic_path`); returns the path."""
     return write_bytes_atomic(target, text.encode("utf-8"), no_clobber=no_clobber, field=field)
+
+
+def user_cache_dir(*parts: str) -> Path:
+    """``$XDG_CACHE_HOME/lsm-inspector/<parts>`` (``~/.cache`` when unset or not absolute, as the
+    XDG base-directory rules say); nothing is created."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"
+    return root.joinpath("lsm-inspector", *parts)
+
+
+def _check_private(path: Path, *, field: str | None) -> None:
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
+        raise LSMError("expected a folder (not a symbolic link or a file)", path=path, field=field)
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        raise LSMError(f"refused: the folder is owned by uid {st.st_uid}, not by this user", path=path, field=field)
+    if st.st_mode & 0o022:
+        raise LSMError(f"refused: the folder is writable by others (mode {stat.S_IMODE(st.st_mode):o}); "
+                       f"expected 0700 or 0755", path=path, field=field)
+
+
+def private_dir(path: str | Path, *, below: str | Path | None = None, create: bool = False,
+                field: str | None = None) -> Path | None:
+    """A folder only this user can write: each folder from ``below`` (exclusive; default: the
+    parent of ``path``) down to ``path`` must be a real folder (no symbolic link), owned by this
+    user and not group- or world-writable, else LSMError. ``create``: missing folders are made 0700;
+    without it a missing folder gives None (a read never creates anything)."""
+    path = Path(path)
+    below = Path(below) if below is not None else path.parent
+    chain = [path, *[p for p in path.parents if p != below and below in p.parents]]
+    if create:
+        try:
+            below.mkdir(parents=True, exist_ok=True, mode=0o700)
+        except OSError as e:
+            raise LSMError(f"cannot make the folder ({_why(e)})", path=below, field=field) from None
+    for p in reversed(chain):
+        try:
+            if create:
+                with contextlib.suppress(FileExistsError):
+                    os.mkdir(p, 0o700)
+            _check_private(p, field=field)
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            raise LSMError(f"cannot make the folder ({_why(e)})", path=p, field=field) from None
+    return path
