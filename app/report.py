@@ -22,7 +22,7 @@ import plotly.graph_objects as go
 from plotly.offline import get_plotlyjs
 
 from backend.errors import LSMError
-from backend.io.atomic import atomic_path
+from backend.io.atomic import atomic_path, check_target
 from backend.jsonsafe import clean
 from backend.progress import Progress, tick
 
@@ -113,8 +113,7 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
     if browser is None:
         raise LSMError("no Chromium found for PNG/SVG export; install chromium or set BROWSER_PATH",
                        field="figures")
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = check_target(folder, field="figures", directory=True, make=True)
     jobs = [(name, fmt) for name in figs for fmt in formats]
     written: list[Path] = []
 
@@ -177,8 +176,7 @@ def write_report(tables: Mapping, out_dir: str | Path, *, simulated: bool, image
 
     ``tables``: ``backend.evaluation.summary_dict(result)`` (or any mapping with the same keys).
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_target(out_dir, field="--out", directory=True, make=True)
     figs = F.all_figures(tables, simulated=simulated)
     target = out / "report.html"
     with atomic_path(target) as tmp:

@@ -113,6 +113,24 @@ def test_library_writers_refuse_bad_paths_with_one_line(tmp_path, case):
         assert temps(sub) == []
 
 
+@pytest.mark.parametrize("case", [c for c in CASES if c != "directory"])
+def test_report_writer_refuses_bad_folders(tmp_path, case):
+    """app.report.write_report / render_images make their folder: a file in the way is one line."""
+    from app.report import find_browser, render_images, write_report
+
+    path, needle = bad_path(tmp_path, case, "report")
+    writers = [lambda: write_report({}, path, simulated=True, images=False)]
+    if find_browser() is not None:  # without one, render_images says so first
+        writers.append(lambda: render_images({}, path))
+    for write in writers:
+        with pytest.raises(LSMError) as e:
+            write()
+        assert needle in str(e.value) and len(str(e.value).splitlines()) == 1
+    (tmp_path / "report_file").write_bytes(b"x")
+    with pytest.raises(LSMError, match="expected a folder"):
+        write_report({}, tmp_path / "report_file", simulated=True, images=False)
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_cli_writers_refuse_bad_paths_exit_2(tmp_path, case, capsys):
     """`lsm query --out`, `lsm import -o`, `lsm samples --out`, `lsm eval --out`: exit 2, one line."""
