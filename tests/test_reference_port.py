@@ -331,3 +331,27 @@ def test_paper_run_ranks_with_direction(maps):
             seen_worse = True
         elif not math.isnan(r["H"]):
             assert not seen_worse  # no label with a direction after a worse-than-chance one
+
+
+def test_reference_zero_features_go_to_the_first_category(maps, minilm):
+    """A zero feature vector scores 0 against every candidate; their argmax gives it the first
+    category (wall), and so does raw-dot."""
+    m = maps[0]
+    F = np.asarray(m.features, np.float32).copy()
+    F[:: 50] = 0
+    z = dataclasses.replace(m, features=F.astype(np.float16))
+    opts = make_options("reference")
+    port = port_vlmaps_masks(z, minilm)
+    for name in ("wall", "floor", "sofa"):
+        assert np.array_equal(run(z, opts.query_params(name, "vlmaps"), minilm).mask, port[name]), name
+
+
+def test_every_convention_is_in_the_presets_table():
+    from pathlib import Path
+
+    from backend.evaluation.options import CONVENTIONS
+
+    text = Path(__file__).resolve().parents[1].joinpath("docs", "methods.md").read_text(encoding="utf-8")
+    table = text[text.index("## 8. Presets"):text.index("## 9.")]
+    for c in CONVENTIONS:
+        assert f"| `{c.name}` |" in table, c.name

@@ -105,7 +105,7 @@ class EvalOptions:
 class Convention:
     """One option on which the two presets differ (methods.md §8): the :class:`EvalOptions` field
     ``name``, its ``paper`` and ``reference`` values, what it decides (``title``) and where the
-    authors' released code does it (``source``: file and line at the commit of methods.md §8)."""
+    authors' released code does it (``source``: a file of :data:`REF` and the line or function)."""
 
     name: str
     paper: Any
@@ -117,7 +117,7 @@ class Convention:
 REF = "aalto-intelligent-robotics/latent_semantics"  # the authors' code (methods.md §8)
 CONVENTIONS: tuple[Convention, ...] = (
     Convention("queries", "mpcat40", "mpcat40+void", "queries: the 40 labels, or all 42 ids",
-               "vlmaps/vlmaps/application/measure_classification.py:62 (every label of the class file)"),
+               "vlmaps/vlmaps/application/measure_classification.py:63 (a query per label of the class file)"),
     Convention("include_void", False, True, "void/unlabeled voxels excluded, or counted as negatives",
                "vlmaps/vlmaps/utils/classification.py classify_one (truth = gt == label over every voxel)"),
     Convention("segmentation_candidates", "mpcat40", "mpcat40+void",
@@ -134,7 +134,7 @@ CONVENTIONS: tuple[Convention, ...] = (
                "vlmaps/vlmaps/application/measure_classification.py:58 (init_categories(mp3dcat[1:-1]))"),
     Convention("unlisted", "compete", "empty",
                "a query that is not a candidate (void, objects, misc, unlabeled): competes, or matches nothing",
-               "vlmaps/vlmaps/vlmaps/utils/index_utils.py:7-20 (find_similar_category_id_static: no return)"),
+               "vlmaps/vlmaps/vlmaps/utils/index_utils.py:7-21 (find_similar_category_id_static: line 21 drops the index)"),
     Convention("similarity", "cosine", "raw-dot",
                "vlmaps scores: renormalised template means and cosine, or unrenormalised means and raw dot "
                "products (ties to the first candidate)",
@@ -157,7 +157,7 @@ CONVENTIONS: tuple[Convention, ...] = (
     Convention("separability_order", "signed-h", "mannwhitney",
                "per-label order: Kruskal-Wallis H with worse-than-chance labels last, or the one-sided "
                "Mann-Whitney U p-value",
-               "vlmaps/analysis/consistency_analysis.py plotMainBoxplot (BoxplotSorting.pval)"),
+               "vlmaps/analysis/consistency_analysis.py plotMainBoxplot (BoxplotSorting.pval; void rows dropped)"),
 )
 
 

@@ -83,17 +83,20 @@ register_mode(QueryMode(
 
 # ---------------------------------------------------------------------------------- vlmaps
 def _vlmaps(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
+    col = 0
     if p.negatives == "other":
         texts = [text, "other"]
-    else:  # "labels": every candidate label name but the query's own, plus "other"
+    else:  # "labels": the candidate label names (the query at its own place) plus "other"
+        ids, names = label_candidates(m, p.candidates)
         lab = label_of(m, text, p.candidates)
         if lab is None and p.unlisted == "empty":
             return _empty(m)
-        texts = [text] + [n for i, n in zip(*label_candidates(m, p.candidates)) if i != lab] + ["other"]
+        col = ids.index(lab) if lab is not None else len(names)
+        texts = names + ([] if lab is not None else [text]) + ["other"]
     if p.similarity == "raw-dot":  # the reference code: unrenormalised template means, raw dot products
         d = m.dot(raw_template_means(encoder, texts, p.templates).T)
-        s = d[:, 0] - d[:, 1:].max(axis=1)
-        raw = np.argmax(d, axis=1) == 0  # ties go to the first candidate, the query
+        s = d[:, col] - np.delete(d, col, axis=1).max(axis=1)
+        raw = np.argmax(d, axis=1) == col  # ties go to the first candidate (a zero feature vector: the first)
     elif p.negatives == "other":
         tq, to = embed_texts(encoder, texts, p.templates)
         # cos(f,q) > cos(f,o)  <=>  f.(q - o) > 0 : one matrix-vector product on raw features
@@ -102,7 +105,7 @@ def _vlmaps(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache
         raw = (d > 0) & (m.norms > 0)
     else:
         c = m.cosine(embed_texts(encoder, texts, p.templates).T)
-        s = c[:, 0] - c[:, 1:].max(axis=1)
+        s = c[:, col] - np.delete(c, col, axis=1).max(axis=1)
         raw = (s > 0) & (m.norms > 0)  # argmax is q (ties are not q)
     return Scored(s, postprocess(m, raw, p.postprocess), raw_mask=raw)
 
