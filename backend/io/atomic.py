@@ -118,7 +118,9 @@ def remove_stale_temps(target: str | Path) -> list[Path]:
     (a killed or crashed writer); never this process's nor a live one's. Returns what was removed."""
     target = Path(target)
     pat = re.compile(_TEMP_RE.format(name=re.escape(target.name)))
-    removed = []
+    removed: list[Path] = []
+    if os.name != "posix":  # os.kill(pid, 0) probes a pid only on POSIX (on Windows it would kill)
+        return removed
     try:
         entries = list(os.scandir(target.parent))
     except OSError:
