@@ -50,7 +50,7 @@ except ImportError:  # tests/ on sys.path instead of the repo root
     from _server import make_room_map, running_dashboard, session_headers
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBE_S = 3.0  # LSM_PROBE_TIMEOUT of every run here
+PROBE_S = 2.0  # LSM_PROBE_TIMEOUT of every run here
 CASE_S = 60.0  # a CLI case that takes longer has hung
 SECRET = Path("/etc/passwd")
 
@@ -58,9 +58,10 @@ SECRET = Path("/etc/passwd")
 # ---------------------------------------------------------------------------------------- the CLI driver
 DRIVER = r"""
 import json, os, sys, time, traceback
-from app.cli import main
+from app.cli import build_parser, main
 from backend.encoders import get_encoder
-get_encoder("minilm")  # every forked case inherits the loaded encoder
+build_parser()  # every forked case inherits the imported commands
+get_encoder("minilm")  # and the loaded encoder
 print("ready", flush=True)
 for line in sys.stdin:
     case = json.loads(line)
@@ -152,7 +153,7 @@ def good_native(path: Path, *, n: int = 30, d: int = D_MINILM, encoder: str = "m
     idx = np.stack([np.arange(n) % 5, np.arange(n) // 5, np.zeros(n, int)], 1)
     m = LatentMap(idx, rng.standard_normal((n, d)).astype(np.float32), 0.05, labels=rng.integers(1, 40, n),
                   instances=np.arange(n), rgb=rng.integers(0, 256, (n, 3)), weights=np.ones(n),
-                  meta=MapMeta(method="fuzz", encoder=encoder, scene="fuzz"))
+                  meta=MapMeta(method="fuzz-method", encoder=encoder, scene="fuzz-scene"))
     return write_map(m, path)
 
 
@@ -325,13 +326,30 @@ def test_the_attribute_size_flip_hung_and_is_now_refused_in_time(native, cli):
     """On main before backend.io.probe, `lsm info` on this file never returned (HDF5 loops holding the GIL)."""
     path = native["hang_attribute_size"][0]
     code, err, secs = cli.run(["info", path])
-    assert code == 2 and "did not open within 3 s" in err and secs < PROBE_S + 10, (code, err, secs)
+    assert code == 2 and f"did not open within {PROBE_S:g} s" in err and secs < PROBE_S + 10, (code, err, secs)
+    check_run(cli.run(["eval", path, "--out", path.parent / "eval", "--no-figures", "--quiet"]), "refused",
+              "did not open within", "lsm eval")
     with pytest.raises(LSMError, match="corrupt HDF5 metadata"):
         probe(path, timeout=1.0)
     t0 = time.monotonic()
     with pytest.raises(LSMError):  # cached: the file is never opened again
         probe(path, timeout=1.0)
     assert time.monotonic() - t0 < 0.5
+
+
+def test_probe_outlives_its_child_and_sees_rewritten_files(tmp_path):
+    """The child killed from outside between probes is replaced; a file rewritten in place is probed again."""
+    import backend.io.probe as P
+
+    a = good_native(tmp_path / "a.lsm.h5", n=3, d=4, encoder="e")
+    probe(a)
+    os.kill(P._PROBER._proc.pid, 9)
+    P._PROBER._proc.wait()
+    probe(good_native(tmp_path / "b.lsm.h5", n=3, d=4, encoder="e"))
+    _flip(a, hang_position(a))
+    os.utime(a, ns=(1, 1))  # a new (size, mtime) key even on a coarse clock
+    with pytest.raises(LSMError, match="did not open within 1 s"):
+        probe(a, timeout=1.0)
 
 
 def test_legal_unusual_maps_are_accepted(tmp_path, cli):
@@ -379,7 +397,7 @@ def assert_flip_explained(path: Path, pos: int, m: LatentMap, orig: dict, ranges
     meta = {"attr:method": m.meta.method, "attr:encoder": m.meta.encoder, "attr:scene": m.meta.scene,
             "attr:label_set": m.meta.label_set}
     for key, value in meta.items():
-        if key in orig and value != orig[key]:
+        if key in orig and value != orig[key]:  # the strings are distinct: find() is where each is stored
             start = data.find(orig[key].encode(), 0)
             assert start <= pos < start + len(orig[key]), f"flip at {pos} changed {key}: {orig[key]!r} -> {value!r}"
     assert m.cell_size == orig["attr:cell_size"] and np.array_equal(m.origin, orig["attr:origin"]), pos
@@ -400,7 +418,7 @@ def read_flipped(path: Path, timeout: float = PROBE_S):
 
 @pytest.fixture(scope="module")
 def flip_base(tmp_path_factory):
-    p = good_native(tmp_path_factory.mktemp("flips") / "base.lsm.h5", n=12, d=8, encoder="e")
+    p = good_native(tmp_path_factory.mktemp("flips") / "base.lsm.h5", n=12, d=8, encoder="fuzz-encoder")
     return p, p.read_bytes(), original_content(p), stored_ranges(p)
 
 
@@ -441,7 +459,7 @@ def test_every_single_byte_flip(flip_base, tmp_path):
     """Every position of the small map flipped (xor 0xff): one line or an explained result; the
     positions that hung HDF5 on main are refused by the probe."""
     base, raw, orig, ranges = flip_base
-    refused = hung = 0
+    refused = hung = changed = 0
     for pos in range(len(raw)):
         b = bytearray(raw)
         b[pos] ^= 0xFF
@@ -451,9 +469,13 @@ def test_every_single_byte_flip(flip_base, tmp_path):
         m, e = read_flipped(p, timeout=2.0)
         if m is not None:
             assert_flip_explained(p, pos, m, orig, ranges, raw)
+            changed += any(not np.array_equal(np.asarray(orig[k]), v) for k, v in
+                           (("features", np.asarray(m.features)), ("indices", m.indices), ("labels", m.labels)))
         else:
             refused += 1
             hung += "did not open within" in str(e)
+    print(f"{len(raw)} flips: {refused} refused ({hung} by the probe's timeout), {len(raw) - refused} opened "
+          f"({changed} with a changed, explained dataset element)")
     assert refused > 0 and hung > 0, (refused, hung)
 
 

@@ -118,16 +118,21 @@ class _Prober:
 
     def _ask(self, path: Path, timeout: float) -> str | None:
         """None if the child got through the file in time, else the one-line reason."""
-        if self._proc is None or self._proc.poll() is not None:
-            self._proc = self._start()
-        proc = self._proc
-        try:
-            proc.stdin.write((json.dumps({"path": os.fspath(path.resolve())}) + "\n").encode())
-            proc.stdin.flush()
-        except OSError:
-            answer = None
+        request = (json.dumps({"path": os.fspath(path.resolve())}) + "\n").encode()
+        for attempt in range(2):
+            if self._proc is None or self._proc.poll() is not None:
+                self._proc = self._start()
+            proc = self._proc
+            try:
+                proc.stdin.write(request)
+                proc.stdin.flush()
+                break
+            except OSError:  # the child died since the last probe (killed from outside): a new one, once
+                self._kill(proc)
+                self._proc = None
         else:
-            answer = self._readline(proc, timeout)
+            raise LSMError("the HDF5 probe process exits as soon as it starts", status=503)
+        answer = self._readline(proc, timeout)
         if answer is not None:
             return None
         code = proc.poll()
