@@ -20,6 +20,7 @@ from scipy import ndimage, stats
 from app.figures import label_boxplots
 from backend.encoders import embed_texts
 from backend.evaluation import evaluate, make_options
+from backend.evaluation.run import map_names
 from backend.labels import get_templates, mpcat40
 from backend.metrics import label_kruskal
 from backend.query import run
@@ -41,15 +42,18 @@ def port_unit(v):
     return v / n
 
 
+_TEXT: dict = {}  # (name, templates) -> the port's text embedding (2457 prompts take a while)
+
+
 def port_text(encoder, names, templates):
     """Their text side: each filled-in template embedded and normalised, averaged per name, the
     mean left as it is (clip_utils get_text_feats + np.mean over templates)."""
     tpl = get_templates(templates)
-    out = []
     for name in names:
-        e = port_unit(np.asarray(encoder.encode([t.format(name.replace("_", " ")) for t in tpl]), np.float32))
-        out.append(e.mean(axis=0))
-    return np.stack(out).astype(np.float32)
+        if (name, templates) not in _TEXT:
+            e = port_unit(np.asarray(encoder.encode([t.format(name.replace("_", " ")) for t in tpl]), np.float32))
+            _TEXT[(name, templates)] = e.mean(axis=0)
+    return np.stack([_TEXT[(name, templates)] for name in names]).astype(np.float32)
 
 
 def port_segmentation(features, text):
@@ -174,6 +178,12 @@ def maps(minilm):
 
 
 @pytest.fixture(scope="module")
+def port_vl(maps, minilm):
+    """The port's VLMaps masks of the first map, per label name."""
+    return port_vlmaps_masks(maps[0], minilm)
+
+
+@pytest.fixture(scope="module")
 def reference(maps):
     return evaluate(maps, preset="reference", modes=["segmentation", "vlmaps"], resolutions=[0.1])
 
@@ -195,10 +205,10 @@ def test_reference_segmentation_counts_per_label(maps, minilm):
         assert np.array_equal(got[~moved], (pred == lab)[~moved])
 
 
-def test_reference_vlmaps_masks_per_label(maps, minilm):
+def test_reference_vlmaps_masks_per_label(maps, minilm, port_vl):
     m = maps[0]
     opts = make_options("reference")
-    port = port_vlmaps_masks(m, minilm)
+    port = port_vl
     for name in NAMES:
         got = run(m, opts.query_params(name, "vlmaps"), minilm).mask
         assert np.array_equal(got, port[name]), name
@@ -209,13 +219,12 @@ def test_reference_vlmaps_masks_per_label(maps, minilm):
     assert run(m, pad.query_params("wall", "vlmaps"), minilm).mask.sum() > port["wall"].sum()
 
 
-def test_reference_macro_metrics(maps, minilm, reference):
+def test_reference_macro_metrics(maps, minilm, reference, port_vl):
     m = maps[0]
     seg = port_segmentation(m.features, embed_texts(minilm, list(NAMES), "none"))
     want = {"segmentation": port_macro({lab: seg == lab for lab in range(42)}, m.labels),
-            "vlmaps": port_macro({lab: mask for lab, mask in enumerate(port_vlmaps_masks(m, minilm).values())},
-                                 m.labels)}
-    mp = {r["mode"]: r for r in reference.per_map if r["map"] == reference.queryability[0]["map"]}
+            "vlmaps": port_macro({NAMES.index(name): mask for name, mask in port_vl.items()}, m.labels)}
+    mp = {r["mode"]: r for r in reference.per_map if r["map"] == map_names(maps)[0]}
     for mode, w in want.items():
         for k, v in w.items():
             assert mp[mode][k] == pytest.approx(v, abs=1e-12), (mode, k)
@@ -225,21 +234,18 @@ def test_reference_macro_metrics(maps, minilm, reference):
 
 
 def test_reference_distinctness_sets_and_w2(maps, reference):
-    intra = [r for r in reference.intra if r["map"] == reference.queryability[0]["map"]]
+    intra = [r for r in reference.intra if r["map"] == map_names(maps)[0]]
     assert {"void", "unlabeled"} <= {r["label"] for r in intra}
     m = maps[0]
-    every = np.arange(m.n)
     F = np.asarray(m.features, np.float64)
-    d_map = port_dispersion(F[every])
+    d_map = port_dispersion(F)  # every voxel: no subsampling, void and unlabeled included
     for r in intra:
         E = F[m.labels == NAMES.index(r["label"])]
         assert r["n_sampled"] == r["n"] == len(E)
         assert r["d_label"] == pytest.approx(port_dispersion(E), abs=1e-9)
         assert r["d_map"] == pytest.approx(d_map, abs=1e-9)
     p = reference.inter_pairs
-    names = [r["map"] for r in reference.maps] if "map" in reference.maps[0] else None
-    by_name = dict(zip(sorted(set(p["map_a"].tolist()) | set(p["map_b"].tolist())), maps))
-    assert names is None or set(by_name) == set(names)
+    by_name = dict(zip(map_names(maps), maps))
     picked = [i for i in range(len(p["w2"])) if {"void", "unlabeled"} & {p["label_a"][i], p["label_b"][i]}][:12]
     picked += [i for i in range(len(p["w2"])) if p["matching"][i]][:8]
     assert picked
