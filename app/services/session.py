@@ -31,13 +31,14 @@ from backend.jsonsafe import clean
 from backend.latent_map import LatentMap
 from backend.query import QueryParams, QueryResult, Truth, TruthParams, get_mode, modes, resolve_truth, run
 
-from app.viewer import CameraPose, Scene
+from app.viewer import SELECTION, CameraPose, Scene
 
 from .colouring import Colouring, SlotInput, base_colours, colour_slots
 from .inspect import instance_rows, pick, select, voxel_info
 from .jobs import EventBus
 from .maps import MapCatalogue
 from .panels import confusion, query_panels
+from .projection import row_selection
 
 SID_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 CUT_MODES = ("auto", "none", "height")
@@ -369,6 +370,27 @@ class Session:
                                         screen_min, screen_max)
             self.last_selection = sel
             self.scene.show_boxes("selection", boxes)
+        self._publish("selection", sel)
+        return sel
+
+    def select_rows(self, rows: Sequence[int] | np.ndarray, *, map_id: str | None = None) -> dict:
+        """Select voxels by row of one shown map (default the main one; the embedding projector's lasso):
+        the summary of a box selection, and the voxels drawn in the selection colour in the 3D view."""
+        with self.lock:
+            self.ensure_view()
+            mid = map_id or self.main_id
+            k = next((i for i, s in enumerate(self.slots) if s.map_id == mid), None)
+            if k is None:
+                raise LSMError(f"map {mid!r} is not shown in this tab", field="map_id", status=409)
+            m = self.catalogue.get(mid)
+            r = np.unique(np.asarray(rows, np.int64).ravel())
+            if len(r) and (r[0] < 0 or r[-1] >= m.n):
+                raise LSMError(f"rows must be in 0..{m.n - 1}", field="rows")
+            sel = row_selection(m, r, map_ids=[s.map_id for s in self.slots],
+                                names=[self.catalogue.info(s.map_id).name for s in self.slots], slot=k,
+                                slots=self.slots)
+            self.last_selection = sel
+            self.scene.highlight("selection", k, r, color=SELECTION, scale=1.15)
         self._publish("selection", sel)
         return sel
 
