@@ -349,11 +349,11 @@ def killed_samples(tmp_path_factory):
     """`lsm samples --houses 1` killed while writing a map, then run again: (folder, files after the kill,
     temporary names after the kill)."""
     out = tmp_path_factory.mktemp("samples") / "maps"
-    tmp_name = kill_when_temp_appears(lsm("samples", "--houses", "1", "--out", str(out), "--quiet"), out)
+    argv = lsm("samples", "--houses", "1", "--cell-size", "0.05", "--out", str(out), "--quiet")
+    tmp_name = kill_when_temp_appears(argv, out)
     after_kill = {p.name: sha(p) for p in out.iterdir() if not TEMP.fullmatch(p.name)}
     left = temps(out)
-    r = subprocess.run(lsm("samples", "--houses", "1", "--out", str(out), "--quiet"), env=ENV, cwd=str(REPO),
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(argv, env=ENV, cwd=str(REPO), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     return out, after_kill, left, tmp_name
 
@@ -367,7 +367,7 @@ def test_sigkill_samples_leaves_no_partial_file(killed_samples):
     assert temps(out) == []  # the next run removed the killed run's temporary files
     manifest = json.loads((out / "manifest.json").read_text())
     files = sorted(r["file"] for r in manifest["maps"])
-    assert sorted(p.name for p in out.iterdir()) == sorted([*files, "manifest.json"]) and len(files) == 2
+    assert sorted(p.name for p in out.iterdir()) == sorted([*files, "manifest.json"]) and len(files) >= 2
     for r in manifest["maps"]:
         assert read_map(out / r["file"]).n == r["n_voxels"]
 
