@@ -115,19 +115,17 @@ def raw_template_means(encoder: TextEncoder, texts: list[str], templates: str) -
     reference code's text side for ``similarity=raw-dot``; methods.md §8). Label spellings are
     embedded readably, as :func:`backend.encoders.embed_texts` does."""
     tpl = get_templates(templates)
-    out = np.empty((len(texts), encoder.dim), np.float32)
     key = cache_id(encoder)
-    todo = [t for t in dict.fromkeys(texts) if (key, templates, t) not in _RAW_MEANS]
+    vals = {t: _RAW_MEANS.get((key, templates, t)) for t in dict.fromkeys(texts)}
+    todo = [t for t, v in vals.items() if v is None]
     if todo:
         v = np.asarray(encoder.encode([f.format(readable(t)) for t in todo for f in tpl]), np.float64)
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
         if len(_RAW_MEANS) > 4096:  # a bounded cache (free-text queries are unbounded)
             _RAW_MEANS.clear()
         for t, mean in zip(todo, v.reshape(len(todo), len(tpl), -1).mean(axis=1)):
-            _RAW_MEANS[(key, templates, t)] = mean.astype(np.float32)
-    for i, t in enumerate(texts):
-        out[i] = _RAW_MEANS[(key, templates, t)]
-    return out
+            vals[t] = _RAW_MEANS[(key, templates, t)] = mean.astype(np.float32)
+    return np.stack([vals[t] for t in texts]).astype(np.float32, copy=False)
 
 
 _RAW_MEANS: dict[tuple, np.ndarray] = {}  # (encoder cache id, template set, text) -> unrenormalised mean
