@@ -193,3 +193,21 @@ def test_otsu_matches_brute_force(seed):
     assert 0.15 < t < 0.4  # between the two modes
     assert otsu_threshold(np.full(5, 0.3)) == 0.3
     assert math.isnan(otsu_threshold(np.array([])))
+
+
+def test_absent_eps_is_the_reference_codes_plus_1e6():
+    """absent=eps: every row counts, ratios are x / (d + 1e-6); a label present but never
+    predicted scores 0 (skip: its precision is NaN and left out), an absent label 0 too."""
+    rows = [{"tp": 8, "fp": 2, "fn": 0, "n_true": 8},   # predicted well
+            {"tp": 0, "fp": 0, "fn": 5, "n_true": 5},   # present, never predicted
+            {"tp": 0, "fp": 3, "fn": 0, "n_true": 0}]   # absent, predicted
+    e = aggregate(rows, absent="eps")
+    p1, r1 = 8 / (10 + 1e-6), 8 / (8 + 1e-6)
+    assert e["precision"] == pytest.approx(p1 / 3, abs=1e-15)
+    assert e["recall"] == pytest.approx(r1 / 3, abs=1e-15)
+    assert e["f1"] == pytest.approx(2 * p1 * r1 / (p1 + r1 + 1e-6) / 3, abs=1e-15)
+    assert e["iou"] == pytest.approx(8 / (10 + 1e-6) / 3, abs=1e-15)
+    assert e["n_rows"] == 3 and e["n_nan_precision"] == 0
+    assert e["micro_f1"] == pytest.approx(16 / (16 + 5 + 5))
+    s = aggregate(rows, absent="skip")
+    assert s["precision"] == pytest.approx(0.8) and s["n_nan_precision"] == 1 and s["n_rows"] == 2

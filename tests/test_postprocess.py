@@ -312,3 +312,25 @@ def test_floor_and_wall_keep_their_recall_at_002(house_002, minilm, text):
         assert got["3d-dense"]["recall"] < 0.5, (negatives, summary)
         if negatives == "labels":
             assert got["3d"]["f1"] > got["none"]["f1"], summary
+
+
+def test_topdown_without_padding_is_scipy_on_the_cropped_box():
+    """topdown_pad off: the reference code's image, the occupied box with no padding, closed,
+    blurred (float64, reflected border), thresholded and dilated by scipy; a matched block at
+    the border of the box is erased, padding keeps it."""
+    rng = np.random.default_rng(4)
+    cols = np.stack(np.unravel_index(rng.choice(30 * 24, 500, replace=False), (30, 24)), 1)
+    idx = np.concatenate([np.c_[cols, np.zeros(len(cols), int)], np.c_[cols[:200], np.ones(200, int)]])
+    idx = np.concatenate([idx, [[0, 0, 0], [29, 23, 0]]])  # the corners of the box
+    idx = np.unique(idx, axis=0)
+    m = _map(idx, 0.05)
+    mask = (idx[:, 0] < 5) | (rng.random(len(idx)) < 0.2)  # a band along the border + noise
+    img = np.zeros((30, 24), bool)
+    img[idx[mask, 0], idx[mask, 1]] = True
+    fg = ndimage.binary_closing(img, iterations=3)
+    fg = ndimage.binary_dilation(ndimage.gaussian_filter(fg.astype(float), sigma=0.8, truncate=3) > 0.5)
+    got = postprocess(m, mask, PostProcess(where="topdown", topdown_pad=False))
+    assert np.array_equal(got, fg[idx[:, 0], idx[:, 1]])
+    padded = postprocess(m, mask, PostProcess(where="topdown"))
+    border = idx[:, 0] == 0
+    assert padded[border & mask].sum() > got[border & mask].sum()
