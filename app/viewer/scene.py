@@ -195,6 +195,7 @@ class Scene:
         self._cut: float | None = None
         self._camera: dict | None = None  # {"pose": {...}} or {"preset": name}
         self._handles: dict[int, tuple[Any, dict[str, Any]]] = {}  # client id -> (client, node name -> handle)
+        self._sent: dict[int, dict[str, _Overlay]] = {}  # client id -> overlay node name -> the overlay it shows
         self._closed = False
 
     # -------------------------------------------------------------- content
@@ -478,6 +479,7 @@ class Scene:
         """Remove this scene's nodes from ``client`` (it left the audience but stays connected)."""
         with self._lock:
             _, handles = self._handles.pop(client.client_id, (None, {}))
+            self._sent.pop(client.client_id, None)
         for h in handles.values():
             try:
                 h.remove()
@@ -492,6 +494,7 @@ class Scene:
         """A client disconnected: drop its handles (viser removed its nodes with it)."""
         with self._lock:
             self._handles.pop(client_id, None)
+            self._sent.pop(client_id, None)
 
     @property
     def n_clients(self) -> int:
@@ -521,6 +524,7 @@ class Scene:
         ``overlays`` (pick highlight, selection boxes), ``camera``.
         """
         want: dict[str, Callable[[], Any]] = {}
+        shows: dict[str, _Overlay] = {}  # overlay nodes: an overlay the client shows already is not sent again
         if "clouds" in parts:
             for c in self._clouds:
                 want[f"/maps/m{c.slot}"] = (lambda c=c: self._add_cloud(client, c))
@@ -532,20 +536,29 @@ class Scene:
             for key, ov in self._overlays.items():
                 name = "/overlay/" + key.replace(":", "_")
                 want[name] = (lambda name=name, ov=ov: self._add_overlay(client, name, ov))
+                shows[name] = ov
         prefixes = tuple(p for part, p in (("clouds", "/maps/"), ("labels", "/labels/"), ("overlays", "/overlay/"))
                          if part in parts)
         handles = self._handles.setdefault(client.client_id, (client, {}))[1]
+        sent = self._sent.setdefault(client.client_id, {})
         try:
             for name in [n for n in handles if n.startswith(prefixes) and n not in want]:
                 handles.pop(name).remove()
+                sent.pop(name, None)
             for name, add in want.items():
+                if name in handles and name in shows and sent.get(name) is shows[name]:
+                    continue  # e.g. a projector selection of 100k voxels is not sent again with each pick
                 handles[name] = add()  # same name: viser replaces the node
+                sent.pop(name, None)
+                if name in shows:
+                    sent[name] = shows[name]
             if "camera" in parts:
                 self._apply_camera(client, self._camera)
         except Exception as e:  # noqa: BLE001 - a client that disconnects mid-way must not break the others
             log.warning("viewer client %s: could not update its scene (%s: %s)", client.client_id,
                         e.__class__.__name__, e)
             self._handles.pop(client.client_id, None)
+            self._sent.pop(client.client_id, None)
 
     def _add_cloud(self, client: Any, c: MapCloud) -> Any:
         pts, col = c._points, c._shown_colors()
