@@ -16,6 +16,7 @@ import { loadClasses, markCurrent } from "./classes.js";
 import { refreshEval } from "./distinctness.js";
 import { renderPick, renderSelection } from "./voxels.js";
 import { bindExports } from "./exports.js";
+import { bindProjection, markPick } from "./projection.js";
 import { bindFollow, onFollowEvent, onQueryEvent, startFollowing } from "./follow.js";
 import { $, toast, usePalette } from "./util.js";
 
@@ -31,7 +32,7 @@ on("view", () => refreshEval());
 
 function listen() {
   openEvents({
-    pick: renderPick,
+    pick: (d) => { renderPick(d); markPick(d); },
     selection: renderSelection,
     camera: (c) => { UI.camera = c; updateHash(); },
     status: showStatus,
@@ -76,7 +77,7 @@ async function init() {
   buildForm();
   buildColourBar(schema ? schema.colour_modes || [] : []);
   buildCutModes(schema ? schema.cut_modes || [] : []);
-  bindView(); bindExports(); bindPlotTools(); bindFollow();
+  bindView(); bindExports(); bindPlotTools(); bindFollow(); bindProjection();
   showValues(); showPickers();
 
   listen();

@@ -1,0 +1,176 @@
+/* The embedding projector: the main map's voxel features projected to 2D (PCA of a seeded
+subsample, computed once on the server and cached), coloured by ground-truth label (the one
+palette), by the current query's cosine score or by match, linked both ways to the 3D view:
+a lasso or box in the plot selects every voxel of the map inside that region (POST
+/api/projection/selection: the 3D view draws them in the selection colour, the selection line
+under the view counts them); a voxel picked in 3D is marked in the plot (`pick` events).
+
+A new query only fetches the subsample's scores (/api/projection/scores), never the coordinates.
+The last update's time (request + redraw) is on the card (data-update-ms), for the tests.
+*/
+
+import { api } from "./api.js";
+import { UI, on } from "./store.js";
+import { $, colour, esc, fmt, fmtInt, readable, toast } from "./util.js";
+import { FONT } from "./plots.js";
+
+const PLOT = "proj-plot";
+const CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["toImage", "autoScale2d"] };
+const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loading: null, dragmode: "lasso" };
+
+const note = (t) => { $("#proj-note").textContent = t; };
+
+/** Time an API call of the panel (kept for the time line: request vs. redraw). */
+async function timed(method, path, body) {
+  const t = performance.now();
+  try { return await api(method, path, body); } finally { P.requestMs = performance.now() - t; }
+}
+
+function done(t0, what) {
+  const ms = performance.now() - t0;
+  const card = $("#projection-card");
+  card.dataset.updateMs = ms.toFixed(0);
+  card.dataset.requestMs = (P.requestMs || 0).toFixed(0);
+  card.dataset.updated = what;
+  card.dataset.seq = String(Number(card.dataset.seq || 0) + 1);
+  $("#proj-time").textContent = `${what} in ${ms.toFixed(0)} ms (request ${(P.requestMs || 0).toFixed(0)} ms)`;
+  P.requestMs = 0;
+}
+
+/** Fetch the projection of the main map (cached on the server) and draw it. */
+export async function loadProjection() {
+  if (!window.Plotly) return;
+  const t0 = performance.now();
+  const want = `${UI.mainId}|${P.method}`;
+  P.loading = want;
+  let d;
+  try { d = await timed("GET", `/api/projection?method=${P.method}`); } catch (e) { note(e.message); return; }
+  if (P.loading !== want) return;  // a newer request is on its way
+  P.data = d; P.scores = null; P.pick = null;
+  $("#proj-desc").textContent = d.description + (d.explained ? ` · PC1 ${fmt(100 * d.explained[0], 1)}%, PC2 ${fmt(100 * d.explained[1], 1)}% of the variance` : "");
+  const sel = $("#proj-method");
+  for (const o of sel.options) o.disabled = !d.methods.includes(o.value);
+  if (P.by !== "gt" && UI.lastQuery && UI.lastQuery.query) await fetchScores();
+  await draw(t0, "drawn");
+}
+
+async function fetchScores() {
+  try { P.scores = await timed("GET", `/api/projection/scores?method=${P.method}`); } catch (e) { P.scores = null; note(e.message); }
+}
+
+function traces() {
+  const d = P.data, out = [];
+  const hover = (i) => `row ${d.rows[i]}`;
+  if (P.by === "gt" || !P.scores) {
+    if (P.by !== "gt") note("Run a query to colour by its score; showing ground-truth labels.");
+    if (d.labels) {
+      const groups = {};
+      d.labels.forEach((l, i) => (groups[l] = groups[l] || []).push(i));
+      for (const it of d.legend) {
+        const idx = groups[it.id] || [];
+        out.push({ type: "scattergl", mode: "markers", name: `${readable(it.label)} (${fmtInt(it.count)})`,
+          x: idx.map((i) => d.x[i]), y: idx.map((i) => d.y[i]), customdata: idx.map((i) => d.rows[i]),
+          marker: { color: it.color, size: 3, opacity: 0.8 }, hovertemplate: `${esc(readable(it.label))}<br>row %{customdata}<extra></extra>` });
+      }
+    } else {
+      out.push({ type: "scattergl", mode: "markers", name: "voxels", x: d.x, y: d.y, customdata: d.rows,
+        marker: { color: "#7f7f7f", size: 3 }, hovertemplate: "row %{customdata}<extra></extra>" });
+    }
+  } else if (P.by === "score") {
+    const s = P.scores;
+    out.push({ type: "scattergl", mode: "markers", name: `cosine to “${s.query}”`, x: d.x, y: d.y, customdata: d.rows, text: s.scores,
+      marker: { color: s.scores, colorscale: "Viridis", cmin: s.range[0], cmax: s.range[1], size: 3, opacity: 0.85,
+        colorbar: { title: { text: "cosine", side: "right", font: { size: 10 } }, thickness: 10, len: 0.8, tickfont: { size: 9 } } },
+      hovertemplate: "cos %{text:.3f}<br>row %{customdata}<extra></extra>", showlegend: false });
+  } else {
+    const s = P.scores, m = [], n = [];
+    s.match.forEach((v, i) => (v ? m : n).push(i));
+    for (const [idx, name, col] of [[n, "no match", colour("non-match")], [m, "match", colour("match")]])
+      out.push({ type: "scattergl", mode: "markers", name: `${name} (${fmtInt(idx.length)})`, x: idx.map((i) => d.x[i]), y: idx.map((i) => d.y[i]),
+        customdata: idx.map((i) => d.rows[i]), marker: { color: col, size: 3, opacity: 0.8 }, hovertemplate: `${name}<br>row %{customdata}<extra></extra>` });
+  }
+  if (P.by === "gt" || P.scores) note("Lasso or box: those voxels light up in the 3D view. Click a voxel in 3D: it is marked here.");
+  const pk = P.pick;
+  out.push(pickTrace(pk));
+  return out;
+}
+
+/** The picked voxel's mark: the 3D view's highlight colour, never dimmed by a selection in the plot; a gl trace
+ * like the points (plotly draws gl traces above the svg ones). */
+function pickTrace(pk) {
+  return { type: "scattergl", mode: "markers", name: "picked voxel", x: pk ? [pk.x] : [], y: pk ? [pk.y] : [],
+    marker: { symbol: "star", size: 17, color: colour("highlight") || "#ffd700", line: { width: 1.5, color: "#000" } },
+    unselected: { marker: { opacity: 1 } }, selected: { marker: { opacity: 1 } }, hoverinfo: "skip", showlegend: !!pk };
+}
+
+async function draw(t0, what) {
+  const el = $("#" + PLOT);
+  if (!el.data) el.innerHTML = "";
+  const layout = { font: FONT, margin: { l: 34, r: 8, t: 6, b: 30 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff",
+    dragmode: P.dragmode, uirevision: `${P.data.map_id}|${P.method}`, hovermode: "closest",
+    xaxis: { title: { text: P.method === "pca" ? "PC1" : "UMAP 1", standoff: 2 }, zeroline: false, gridcolor: "#eef0f3" },
+    yaxis: { title: { text: P.method === "pca" ? "PC2" : "UMAP 2", standoff: 2 }, zeroline: false, gridcolor: "#eef0f3" },
+    legend: { font: { size: 9 }, itemsizing: "constant", x: 1, xanchor: "right", y: 1, bgcolor: "rgba(255,255,255,.75)" } };
+  await Plotly.react(el, traces(), layout, CFG);
+  done(t0, what);
+}
+
+/** Recolour after a new query or colour choice: only the subsample's scores come from the server. */
+async function recolour() {
+  if (!P.data) return loadProjection();
+  const t0 = performance.now();
+  if (P.by !== "gt") await fetchScores();
+  await draw(t0, "recoloured");
+}
+
+/** Mark the voxel picked in the 3D view (a `pick` event of the session). */
+export async function markPick(d) {
+  if (!P.data || !window.Plotly) return;
+  if (!d || !d.hit || d.map_id !== P.data.map_id) { if (P.pick) { P.pick = null; await draw(performance.now(), "unmarked"); } return; }
+  const t0 = performance.now();
+  let p;
+  try { p = await timed("GET", `/api/projection/point?method=${P.method}&map_id=${encodeURIComponent(d.map_id)}&row=${d.row}`); } catch (e) { return; }
+  if (p.x == null) { note("The picked voxel is outside the UMAP subsample: it has no place in this plot."); return; }
+  P.pick = p;
+  const el = $("#" + PLOT);
+  if (el.data) await Plotly.restyle(el, { x: [[p.x]], y: [[p.y]], showlegend: true }, [el.data.length - 1]);  // only the mark moves
+  else await draw(t0, "drawn");
+  $("#projection-card").dataset.pickRow = String(p.row);
+  done(t0, "marked");
+}
+
+async function selected(ev) {
+  if (!ev || !P.data) return;
+  let poly = null;
+  if (ev.range && ev.range.x) { const [x0, x1] = ev.range.x, [y0, y1] = ev.range.y; poly = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]; }
+  else if (ev.lassoPoints && ev.lassoPoints.x) poly = ev.lassoPoints.x.map((x, i) => [x, ev.lassoPoints.y[i]]);
+  if (!poly || poly.length < 3) return;
+  if (poly.length > 1000) { const k = Math.ceil(poly.length / 1000); poly = poly.filter((_, i) => i % k === 0); }
+  const t0 = performance.now();
+  try {
+    const r = await timed("POST", "/api/projection/selection", { polygon: poly, method: P.method });
+    const card = $("#projection-card");
+    card.dataset.selected = String(r.n_selected);
+    note(`${fmtInt(r.n_selected)} voxels of the map inside the region (every voxel placed by the projection, not only the plotted ones) are lit in the 3D view.`);
+    done(t0, "selected");
+  } catch (e) { toast(e.message); }
+}
+
+export function bindProjection() {
+  $("#proj-colour").addEventListener("change", (e) => { P.by = e.target.value; recolour(); });
+  $("#proj-method").addEventListener("change", (e) => { P.method = e.target.value; loadProjection(); });
+  const el = $("#" + PLOT);
+  on("result", ({ result }) => {
+    if (!P.data || (result && result.main_id && result.main_id !== P.data.map_id)) loadProjection();
+    else if (P.by !== "gt") recolour();
+  });
+  on("view", () => loadProjection());
+  // plotly's own events, once the plot exists
+  const hook = () => {
+    if (!el.on) { setTimeout(hook, 300); return; }
+    el.on("plotly_selected", selected);
+    el.on("plotly_relayout", (r) => { if (r && r.dragmode) P.dragmode = r.dragmode; });
+    el.on("plotly_deselect", () => api("DELETE", "/api/selection").catch(() => {}));
+  };
+  hook();
+}
