@@ -165,6 +165,7 @@ def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int =
 def locate(projections: Projections, s: Any, map_id: str, row: int, *, method: str = "pca", seed: int = 0,
            size: int = DEFAULT_SIZE) -> dict:
     """GET /api/projection/point: where voxel ``row`` of the projected map lies in the plane."""
+    t0 = time.perf_counter()
     with s.lock:
         main = s.main_id
     if map_id != main:
@@ -180,8 +181,10 @@ def locate(projections: Projections, s: Any, map_id: str, row: int, *, method: s
     elif p.places_every_voxel:
         xy = p.transform(np.asarray(m.features[row:row + 1], np.float32))[0]
     else:
-        return {"map_id": map_id, "row": row, "in_sample": False, "x": None, "y": None}
-    return clean({"map_id": map_id, "row": row, "in_sample": bool(in_sample), "x": float(xy[0]), "y": float(xy[1])})
+        return {"map_id": map_id, "row": row, "in_sample": False, "x": None, "y": None,
+                "timing_ms": {"total": (time.perf_counter() - t0) * 1e3}}
+    return clean({"map_id": map_id, "row": row, "in_sample": bool(in_sample), "x": float(xy[0]), "y": float(xy[1]),
+                  "timing_ms": {"total": (time.perf_counter() - t0) * 1e3}})
 
 
 def region_rows(projections: Projections, m: LatentMap, p: Projection, polygon: Sequence[Sequence[float]], *,

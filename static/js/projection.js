@@ -23,7 +23,12 @@ const note = (t) => { $("#proj-note").textContent = t; };
 /** Time an API call of the panel (kept for the time line: request vs. redraw). */
 async function timed(method, path, body) {
   const t = performance.now();
-  try { return await api(method, path, body); } finally { P.requestMs = performance.now() - t; }
+  P.serverMs = null;
+  try {
+    const r = await api(method, path, body);
+    if (r && r.timing_ms) P.serverMs = r.timing_ms.total;
+    return r;
+  } finally { P.requestMs = performance.now() - t; }
 }
 
 function done(t0, what) {
@@ -31,10 +36,13 @@ function done(t0, what) {
   const card = $("#projection-card");
   card.dataset.updateMs = ms.toFixed(0);
   card.dataset.requestMs = (P.requestMs || 0).toFixed(0);
+  card.dataset.serverMs = P.serverMs != null ? P.serverMs.toFixed(0) : "";
   card.dataset.updated = what;
   card.dataset.seq = String(Number(card.dataset.seq || 0) + 1);
-  $("#proj-time").textContent = `${what} in ${ms.toFixed(0)} ms (request ${(P.requestMs || 0).toFixed(0)} ms)`;
-  P.requestMs = 0;
+  const srv = P.serverMs != null ? `, server ${P.serverMs.toFixed(0)} ms` : "";
+  $("#proj-time").textContent = `${what} in ${ms.toFixed(0)} ms (request ${(P.requestMs || 0).toFixed(0)} ms${srv})`;
+  $("#proj-time").title = "this panel's last update: from the request to the redrawn plot; request = the HTTP round trip, server = the work on the server";
+  P.requestMs = 0; P.serverMs = null;
 }
 
 /** Fetch the projection of the main map (cached on the server) and draw it. */
