@@ -214,6 +214,8 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
         assert time.time() - t0 < 20, "the selected voxels never lit up in the 3D view"
         time.sleep(0.3)
     shot(page, "proj_01_selection")
+    sel_js = "(document.getElementById('proj-plot').layout.selections || []).length"
+    assert page.evaluate(sel_js) > 0
 
     # a voxel clicked in 3D is marked in the projection
     call(dash, page, "DELETE", "/api/selection")
@@ -229,6 +231,16 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     mark_ms = page.get_attribute("#projection-card", "data-update-ms")
     shot(page, "proj_02_pick")
     assert session(dash, page)["viewer_clients"] >= 1
+    # a new query clears the tab's selection: the plot's box goes too
+    page.evaluate("Plotly.relayout('proj-plot', {dragmode: 'select'})")
+    page.mouse.move(box["x"] + 2, box["y"] + 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] * 0.5, box["y"] + box["height"] * 0.9, steps=8)
+    page.mouse.up()
+    page.wait_for_function(f"{sel_js} > 0", timeout=30_000)
+    submit_query(page, "bed")
+    page.wait_for_function(f"{sel_js} === 0", timeout=30_000)
+    assert call(dash, page, "GET", "/api/selection").json() is None
     print(f"projector: recolour {recolour_ms} ms, pick mark {mark_ms} ms in the page; test {time.time() - t_start:.1f} s")
     assert time.time() - t_start < 60
 

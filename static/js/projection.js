@@ -16,7 +16,8 @@ import { FONT } from "./plots.js";
 
 const PLOT = "proj-plot";
 const CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["toImage", "autoScale2d"] };
-const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loading: null, dragmode: "lasso" };
+const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loading: null, dragmode: "lasso",
+  selRev: 0, clearSel: false };
 
 const note = (t) => { $("#proj-note").textContent = t; };
 
@@ -52,7 +53,7 @@ export async function loadProjection() {
   const want = `${UI.mainId}|${P.method}`;
   P.loading = want;
   let d;
-  try { d = await timed("GET", `/api/projection?method=${P.method}`); } catch (e) { note(e.message); return; }
+  try { d = await timed("GET", `/api/projection?method=${P.method}`); } catch (e) { P.loading = null; note(e.message); return; }
   if (P.loading !== want) return;  // a newer request is on its way
   P.data = d; P.scores = null; P.pick = null;
   $("#proj-desc").textContent = d.description + (d.explained ? ` · PC1 ${fmt(100 * d.explained[0], 1)}%, PC2 ${fmt(100 * d.explained[1], 1)}% of the variance` : "");
@@ -60,6 +61,11 @@ export async function loadProjection() {
   for (const o of sel.options) o.disabled = !d.methods.includes(o.value);
   if (P.by !== "gt" && UI.lastQuery && UI.lastQuery.query) await fetchScores();
   await draw(t0, "drawn");
+}
+
+/** Load the projection of ``mapId`` unless it is shown or on its way (a map change sends "result" and "view"). */
+function ensureLoaded(mapId) {
+  if (P.loading !== `${mapId || UI.mainId}|${P.method}`) loadProjection();
 }
 
 async function fetchScores() {
@@ -115,10 +121,12 @@ async function draw(t0, what) {
   const el = $("#" + PLOT);
   if (!el.data) el.innerHTML = "";
   const layout = { font: FONT, margin: { l: 34, r: 8, t: 6, b: 30 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff",
-    dragmode: P.dragmode, uirevision: `${P.data.map_id}|${P.method}`, hovermode: "closest",
+    dragmode: P.dragmode, uirevision: `${P.data.map_id}|${P.method}`, selectionrevision: `${P.data.map_id}|${P.method}|${P.selRev}`,
+    hovermode: "closest",
     xaxis: { title: { text: P.method === "pca" ? "PC1" : "UMAP 1", standoff: 2 }, zeroline: false, gridcolor: "#eef0f3" },
     yaxis: { title: { text: P.method === "pca" ? "PC2" : "UMAP 2", standoff: 2 }, zeroline: false, gridcolor: "#eef0f3" },
     legend: { font: { size: 9 }, itemsizing: "constant", x: 1, xanchor: "right", y: 1, bgcolor: "rgba(255,255,255,.75)" } };
+  if (P.clearSel) { layout.selections = []; P.clearSel = false; }
   await Plotly.react(el, traces(), layout, CFG);
   done(t0, what);
 }
@@ -168,11 +176,12 @@ export function bindProjection() {
   $("#proj-colour").addEventListener("change", (e) => { P.by = e.target.value; recolour(); });
   $("#proj-method").addEventListener("change", (e) => { P.method = e.target.value; loadProjection(); });
   const el = $("#" + PLOT);
-  on("result", ({ result }) => {
-    if (!P.data || (result && result.main_id && result.main_id !== P.data.map_id)) loadProjection();
-    else if (P.by !== "gt") recolour();
+  on("result", ({ result, moved }) => {
+    if (!P.data || (result && result.main_id && result.main_id !== P.data.map_id)) { ensureLoaded(result && result.main_id); return; }
+    if (!moved) { P.selRev += 1; P.clearSel = true; }  // a new query clears the tab's selection: so does the plot
+    if (P.by !== "gt" || P.clearSel) recolour();
   });
-  on("view", () => loadProjection());
+  on("view", () => ensureLoaded(UI.mainId));
   // plotly's own events, once the plot exists
   const hook = () => {
     if (!el.on) { setTimeout(hook, 300); return; }
