@@ -138,3 +138,32 @@ def test_label_instances_on_a_map():
     m2 = LatentMap(idx, rng.normal(size=(len(idx), 4)).astype(np.float32), 0.05)
     with pytest.raises(LSMError, match="labels"):
         label_instances(m2)
+
+
+def test_eval_sweep_uses_maps_built_at_each_size(minilm):
+    """Maps of one scene, method and encoder at several cell sizes: the finest is evaluated, the others are its
+    sweep's built levels (source built); a size without a built map is re-voxelised (source revoxelised)."""
+    from conftest import labelled_map
+
+    from backend.evaluation import evaluate
+
+    fine = labelled_map(minilm, n=900, shape=(16, 16, 8), seed=1)
+    coarse = labelled_map(minilm, n=200, shape=(8, 8, 4), seed=2, noise=0.6)  # "built" at 0.1 m: other features
+    coarse = LatentMap(coarse.indices, coarse.features, 0.1, labels=coarse.labels, meta=coarse.meta)
+    other = labelled_map(minilm, n=900, shape=(16, 16, 8), seed=3)
+    other.meta = MapMeta(method="test", encoder=minilm.id, scene="elsewhere")
+    res = evaluate([coarse, fine, other], modes=("segmentation",), resolutions=(0.05, 0.1, 0.2), subsample=None)
+    names = [m["map"] for m in res.maps]
+    assert len(names) == 2 and all(m["cell_size"] == 0.05 for m in res.maps)  # coarse is a level, not a map
+    assert sorted(len(m["sweep_maps"]) for m in res.maps) == [0, 1]
+    assert {r["cell_size"] for r in res.queryability} == {0.05}
+    src = {r["cell_size"]: r["source"] for r in res.resolution}
+    assert src == {0.05: "built", 0.1: "mixed", 0.2: "revoxelised"}  # scene "unit" built at 0.1, "elsewhere" not
+    # the built level is the coarse map itself: its voxel count, not a re-voxelised fine map's
+    row = [r for r in res.resolution if r["cell_size"] == 0.1][0]
+    assert row["n_maps"] == 2 and row["n_voxels"] == (coarse.n + revoxelise(other, 0.1).n) / 2
+    # two maps of one scene at the same size: both evaluated on their own, and said so
+    twin = labelled_map(minilm, n=900, shape=(16, 16, 8), seed=4)
+    res2 = evaluate([fine, twin, coarse], modes=("segmentation",), resolutions=(0.05, 0.1), subsample=None)
+    assert len(res2.maps) == 3 and any("same cell size" in s for s in res2.skipped)
+    assert {r["source"] for r in res2.resolution if r["cell_size"] == 0.1} == {"mixed"}

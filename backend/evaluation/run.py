@@ -19,7 +19,7 @@ from ..threads import single_thread_worker, torch_threads
 from .distinctness import LabelSets, inter_map, label_sets
 from .options import EvalOptions, Query, query_set, resolve_options
 from .queryability import query_rows, summarise
-from .resolution import Sweep, resolution_table, sweep
+from .resolution import Sweep, built_versions, resolution_table, sweep
 from .tables import EvalResult, versions
 
 PER_MAP_SHARE = 0.7  # of the progress bar: the per-map stages; then W2 pairs up to 0.95, then tables
@@ -80,22 +80,26 @@ def _encoders(maps: Sequence[LatentMap], encoder, force: bool) -> list:
 
 
 def _one_map(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
-             progress: Progress) -> MapRun:
-    """Queries at the map's cell size, its label sets, then the resolution sweep."""
+             progress: Progress, built: dict[float, tuple[LatentMap, str]] | None = None) -> MapRun:
+    """Queries at the map's cell size, its label sets, then the resolution sweep (``built``: the same
+    scene built at other cell sizes, {cell size: (map, name)})."""
     t0 = time.perf_counter()
     rows = query_rows(m, name, queries, enc, opts, force, scaled(progress, 0.0, 0.5))
     t1 = time.perf_counter()
     sets = label_sets(m, name, opts)
     tick(progress, 0.65)
     t2 = time.perf_counter()
-    sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 0.65, 1.0))
+    sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 0.65, 1.0), built=built)
     seconds = {"queries": t1 - t0, "distinctness_sets": t2 - t1, "resolution": time.perf_counter() - t2}
     tick(progress, 1.0)
     return MapRun(rows, sets, sw, seconds)
 
 
-def _per_map(maps, names, queries, encs, opts: EvalOptions, force: bool, jobs: int, progress: Progress) -> list[MapRun]:
-    """:func:`_one_map` of every map, on ``jobs`` threads; progress = the mean over maps."""
+def _per_map(maps, names, queries, encs, opts: EvalOptions, force: bool, jobs: int, progress: Progress,
+             built: Sequence[dict] | None = None) -> list[MapRun]:
+    """:func:`_one_map` of every map, on ``jobs`` threads; progress = the mean over maps.
+    ``built[k]``: map k's versions at other cell sizes ({cell size: (map, name)})."""
+    built = built or [None] * len(maps)
     fractions = [0.0] * len(maps)
     lock = threading.Lock()
 
@@ -108,10 +112,11 @@ def _per_map(maps, names, queries, encs, opts: EvalOptions, force: bool, jobs: i
         return report
 
     if jobs == 1 or len(maps) == 1:
-        return [_one_map(m, names[k], queries, encs[k], opts, force, progress_of(k)) for k, m in enumerate(maps)]
+        return [_one_map(m, names[k], queries, encs[k], opts, force, progress_of(k), built[k])
+                for k, m in enumerate(maps)]
     with ThreadPoolExecutor(max_workers=min(jobs, len(maps)), thread_name_prefix="lsm-eval",
                             initializer=single_thread_worker) as ex:
-        futs = [ex.submit(_one_map, m, names[k], queries, encs[k], opts, force, progress_of(k))
+        futs = [ex.submit(_one_map, m, names[k], queries, encs[k], opts, force, progress_of(k), built[k])
                 for k, m in enumerate(maps)]
         try:
             return [f.result() for f in futs]
@@ -136,6 +141,10 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
              progress: Progress = None, **kw) -> EvalResult:
     """Evaluate ``maps`` (each with ground-truth labels) and return every table of an eval run.
 
+    Maps of the same scene, method and encoder at several cell sizes are one map built at several
+    sizes (:func:`backend.evaluation.resolution.built_versions`): the finest is evaluated and the
+    others are the built levels of its resolution sweep (``maps[...]["sweep_maps"]`` names them).
+
     ``options`` (an :class:`EvalOptions`, e.g. from :func:`make_options`) or ``preset`` ("paper"
     default, "reference") plus the explicit keyword overrides (``modes``, ``queries``,
     ``templates``, ``subsample`` (a ratio or None for every voxel), ``seed``, ``resolutions``, and
@@ -156,10 +165,13 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
         ls = _check_maps(maps)
         qs = query_set(opts, ls)
         encs = _encoders(maps, encoder, force_encoder)
-        names = map_names(maps)
+        all_names = map_names(maps)
+        keep, other_sizes, notes = built_versions(maps, all_names)
+        built = [{c: (maps[j], all_names[j]) for c, j in other_sizes.get(i, {}).items()} for i in keep]
+        maps, names, encs = [maps[i] for i in keep], [all_names[i] for i in keep], [encs[i] for i in keep]
         tick(progress, 0.0, "starting")
 
-        per = _per_map(maps, names, qs, encs, opts, force_encoder, jobs, scaled(progress, 0.0, PER_MAP_SHARE))
+        per = _per_map(maps, names, qs, encs, opts, force_encoder, jobs, scaled(progress, 0.0, PER_MAP_SHARE), built)
         t_maps = time.perf_counter()
         qrows = [r for p in per for r in p.query_rows]
         q = summarise(qrows, absent=opts.absent)
@@ -172,7 +184,9 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
         timings = {"maps": t_maps - t_start, "w2": inter.w2_seconds, "total": time.perf_counter() - t_start,
                    "per_map": {names[k]: p.seconds for k, p in enumerate(per)}}
         tick(progress, 1.0, "done")
-        return EvalResult(opts, [_map_row(m, names[k], encs[k]) for k, m in enumerate(maps)], qrows, q.table1,
+        rows = [dict(_map_row(m, names[k], encs[k]), sweep_maps=[n for _, (_, n) in sorted(built[k].items())])
+                for k, m in enumerate(maps)]
+        return EvalResult(opts, rows, qrows, q.table1,
                           q.per_map, q.per_class, [r for p in per for r in p.sets.intra], inter.pairs, inter.summary,
-                          resolution, [s for p in per for s in p.skipped] + inter.skipped, versions(), timings,
+                          resolution, notes + [s for p in per for s in p.skipped] + inter.skipped, versions(), timings,
                           {names[k]: encs[k].id for k in range(len(maps))})
