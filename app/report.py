@@ -47,8 +47,9 @@ CAPTIONS = {
                      "matching = same label. Dashed lines: medians (methods.md §5).",
     "w2_labels": "Per label: W2 of its matching and non-matching pairs; sorted by the Kruskal-Wallis H between the "
                  "two groups; whiskers 1.5 IQR, outliers hidden; triangles mark the most / least frequent labels.",
-    "f1_vs_cell_size": "Macro F1 after re-voxelising each map to a coarser cell (weighted mean features, majority "
-                       "labels; methods.md §6).",
+    "f1_vs_cell_size": "Macro F1 of each method at each cell size. Filled markers: maps built at that size (given "
+                       "to the run; source = built in resolution.csv); open markers: maps re-voxelised from a finer "
+                       "one (weighted mean features, majority labels; source = revoxelised, or mixed; methods.md §6).",
     "map_size_vs_cell_size": "Map size = N voxels x D x bits per value, mean over the maps of a method.",
 }
 
@@ -104,9 +105,11 @@ def _run(coro):
 
 
 def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=("png", "svg"),
-                  progress: Progress = None, timeout: float = 120) -> list[Path]:
-    """Render each figure to ``folder/<name>.<fmt>`` with kaleido and the system Chromium (one
-    browser for all); files are written atomically. Raises LSMError when no browser is found."""
+                  png_scale: float = 1.0, progress: Progress = None, timeout: float = 120) -> list[Path]:
+    """Render each figure to ``folder/<name>.<fmt>`` (png, svg, pdf) with kaleido and the system
+    Chromium (one browser for all); files are written atomically. The size is the figure's layout
+    width x height in CSS px (96 per inch: PDF and SVG are vector at that size); a PNG has
+    ``png_scale`` times as many pixels (``dpi / 96`` for a dpi). Raises LSMError when no browser is found."""
     import kaleido
 
     browser = find_browser()
@@ -123,7 +126,10 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
                 fig = figs[name]
                 w = fig.layout.width or FIG_SIZE.get(name, (1000, None))[0] or 1000
                 h = fig.layout.height or 500
-                data = await k.calc_fig(fig, opts={"format": fmt, "width": int(w), "height": int(h)})
+                opts = {"format": fmt, "width": int(w), "height": int(h)}
+                if fmt == "png":
+                    opts["scale"] = png_scale
+                data = await k.calc_fig(fig, opts=opts)
                 target = folder / f"{name}.{fmt}"
                 with atomic_path(target) as tmp:
                     tmp.write_bytes(data)
