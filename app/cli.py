@@ -12,7 +12,7 @@ import os
 import sys
 
 # Sub-command modules, in the order `lsm --help` lists them.
-COMMANDS = ["info", "query", "importers", "samples", "eval", "serve"]
+COMMANDS = ["info", "query", "importers", "samples", "eval", "figure", "serve"]
 
 
 def build_parser() -> argparse.ArgumentParser:
