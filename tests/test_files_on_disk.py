@@ -420,3 +420,83 @@ def test_server_export_into_a_bad_folder_is_a_4xx_json(tmp_path):
                 body = r.json()
                 assert body["field"] == "name" and "afile is a file" in body["error"], body
                 assert str(tmp_path) not in r.text and len(body["error"].splitlines()) == 1
+
+
+# ------------------------------------------------------------------------------ the dashboard's eval cache
+@pytest.fixture
+def panels(tmp_path, monkeypatch):
+    """EvalPanels on two room maps, the user cache under tmp_path (XDG_CACHE_HOME)."""
+    from app.services.eval_panels import EvalPanels
+    from app.services.jobs import EventBus
+    from app.services.maps import MapCatalogue
+    from tests._server import LIGHT_EVAL, make_room_set
+
+    from backend import products
+
+    monkeypatch.setenv("LSM_CACHE_DIR", str(products._native_cache_dir()))  # the compiled kernels stay put
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    maps = make_room_set(tmp_path / "maps")
+    cat = MapCatalogue([tmp_path / "maps"])
+
+    def make():
+        return EvalPanels(cat, EventBus(), options=LIGHT_EVAL)
+    return make, cat, maps
+
+
+def test_eval_cache_read_writes_nothing(panels, tmp_path):
+    make, cat, maps = panels
+    r = make().status(cat.infos["room01_sim-a"], start=False)
+    assert r["status"] == "idle" and "POST" in r["message"]
+    assert not (tmp_path / "cache").exists() and sorted(p.name for p in (tmp_path / "maps").iterdir()) == \
+        sorted(p.name for p in maps)
+
+
+def test_eval_cache_refuses_folders_others_can_write(panels, tmp_path):
+    make, cat, _ = panels
+    shared = tmp_path / "cache" / "lsm-inspector"
+    shared.mkdir(parents=True)
+    shared.chmod(0o777)  # e.g. XDG_CACHE_HOME pointing at a shared folder someone prepared
+    for start in (False, True):
+        with pytest.raises(LSMError, match="writable by others"):
+            make().status(cat.infos["room01_sim-a"], start=start)
+    shared.chmod(0o700)
+    (shared / "eval").symlink_to(tmp_path)
+    with pytest.raises(LSMError, match="symbolic link"):
+        make().status(cat.infos["room01_sim-a"], start=False)
+    (shared / "eval").unlink()
+    if ROOT:  # another user's folder (only root can make one for the test)
+        (shared / "eval").mkdir()
+        os.chown(shared / "eval", 4321, 4321)
+        with pytest.raises(LSMError, match="owned by uid 4321"):
+            make().status(cat.infos["room01_sim-a"], start=False)
+
+
+def test_eval_cache_beside_the_maps_is_read_only_if_private(panels, tmp_path):
+    make, cat, maps = panels
+    legacy = tmp_path / "maps" / "_eval" / make().key()
+    legacy.mkdir(parents=True)
+    (legacy / "summary.json").write_text(json.dumps({"maps": [{"map": "room01_sim-a"}], "intra": []}))
+    r = make().status(cat.infos["room01_sim-a"], start=False)
+    assert r["status"] == "done" and r["source"] == "cache" and r["summary"]["n_maps"] == 1
+    (tmp_path / "maps" / "_eval").chmod(0o777)  # anyone could have planted it: ignored
+    assert make().status(cat.infos["room01_sim-a"], start=False)["status"] == "idle"
+    assert not (tmp_path / "cache").exists()
+
+
+def test_eval_computed_into_the_private_user_cache(panels, tmp_path):
+    make, cat, maps = panels
+    p = make()
+    info = cat.infos["room01_sim-a"]
+    assert p.status(info, start=True)["status"] in ("running", "done")
+    t0 = time.time()
+    while (r := p.status(info, start=False))["status"] == "running":
+        assert time.time() - t0 < 300
+        time.sleep(0.5)
+    assert r["status"] == "done", r
+    root = tmp_path / "cache" / "lsm-inspector"
+    out = root / "eval" / p.key()
+    assert Path(r["out_dir"]) == out and (out / "summary.json").is_file()
+    assert [oct(d.stat().st_mode & 0o777) for d in (root, root / "eval")] == ["0o700", "0o700"]
+    assert not (tmp_path / "maps" / "_eval").exists() and temps(root / "eval") == []
+    again = make().status(info, start=False)  # a new server finds it without computing
+    assert again["status"] == "done" and again["source"] == "cache"

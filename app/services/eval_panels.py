@@ -3,11 +3,16 @@
 Where it comes from, in order:
 
 1. ``--eval DIR``: the ``summary.json`` an `lsm eval` run wrote there;
-2. the cache beside the maps, ``<folder of the first map>/_eval/<key>/`` (key: a hash of the map
-   files' paths, sizes and modification times, and of the options), written by an earlier run;
-3. computed in the background on first need, in a child process (``python -m
-   app.services.evalworker``: one compute thread, lower priority, so the dashboard stays
-   responsive) and written to that cache like `lsm eval` would (atomically, via a staging folder).
+2. the user's cache, ``$XDG_CACHE_HOME/lsm-inspector/eval/<key>/`` (default ``~/.cache``; key: a
+   hash of the map files' paths, sizes and modification times, and of the options), written by an
+   earlier run; its folders are made 0700 and refused if a link, another user's or writable by
+   others (``backend.io.atomic.private_dir``), so no other user can plant or read a result;
+3. read only: ``<folder of the first map>/_eval/<key>/``, where earlier versions wrote it, if this
+   user owns it and nobody else can write it;
+4. computed in the background on first need (a POST; a read never writes), in a child process
+   (``python -m app.services.evalworker``: one compute thread, lower priority, so the dashboard
+   stays responsive) and written to the user's cache like `lsm eval` would (atomically, via a
+   staging folder).
 
 The page gets plotly figures made by ``app.figures`` from the tables, for the (method, encoder)
 group of the map it shows. One result for every session; its progress is a global ``job`` event.
@@ -28,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from backend.errors import LSMError
+from backend.io.atomic import private_dir, user_cache_dir
 
 from app import figures as F
 
@@ -123,16 +129,20 @@ class EvalPanels:
         opt = hashlib.sha256(json.dumps(self.options, sort_keys=True, default=str).encode()).hexdigest()[:8]
         return f"{h.hexdigest()[:16]}-{opt}"
 
-    def cache_dir(self) -> Path:
-        base = Path(next(iter(self.catalogue.infos.values())).path).resolve().parent / "_eval"
+    def cache_dir(self, *, create: bool = False) -> Path | None:
+        """``<user cache>/eval/<key>``; its parent folders are made 0700 with ``create`` (else None
+        when they are missing). LSMError if they are a link, another user's or writable by others."""
+        root = private_dir(user_cache_dir("eval"), below=user_cache_dir().parent, create=create, field="eval cache")
+        return None if root is None else root / self.key()
+
+    def legacy_dir(self) -> Path | None:
+        """``<folder of the first map>/_eval/<key>`` (earlier versions' cache, read only) when it holds
+        a result and is this user's, not writable by others; else None."""
+        maps = Path(next(iter(self.catalogue.infos.values())).path).resolve().parent
         try:
-            base.mkdir(parents=True, exist_ok=True)
-            probe = base / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError:
-            base = Path(tempfile.gettempdir()) / "lsm-inspector-eval"
-        return base / self.key()
+            return private_dir(maps / "_eval" / self.key(), below=maps)
+        except LSMError:
+            return None
 
     # ------------------------------------------------------------------ compute
     def _compute(self, out: Path, progress) -> dict:
@@ -195,16 +205,17 @@ class EvalPanels:
             with self.lock:
                 self.result = {"tables": tables, "source": f"--eval {self.eval_dir}", "out_dir": str(self.eval_dir)}
             return
-        out = self.cache_dir()
-        tables = _load(out)
-        if tables is not None:
-            with self.lock:
-                self.result = {"tables": tables, "source": "cache", "out_dir": str(out)}
-            return
+        for out in (self.cache_dir(), self.legacy_dir()):
+            tables = _load(out) if out is not None else None
+            if tables is not None:
+                with self.lock:
+                    self.result = {"tables": tables, "source": "cache", "out_dir": str(out)}
+                return
         if not start or failed:
             return
 
         def run(progress):
+            out = self.cache_dir(create=True)
             tables = self._compute(out, progress)
             with self.lock:
                 self.result = {"tables": tables, "source": "computed in the background", "out_dir": str(out)}
@@ -240,7 +251,7 @@ class EvalPanels:
         if job is not None:
             return {**job.as_dict(), "source": "computing"}
         return {"name": "eval", "status": "idle", "progress": 0.0, "error": None, "elapsed_s": 0.0,
-                "message": "not computed yet (GET /api/eval starts it)"}
+                "message": "not computed yet (POST /api/eval starts it)"}
 
     def close(self) -> None:
         """Stop a running child process (our own: the background eval run)."""

@@ -239,7 +239,7 @@ def _check_private(path: Path, *, field: str | None) -> None:
         raise LSMError(f"refused: the folder is owned by uid {st.st_uid}, not by this user", path=path, field=field)
     if st.st_mode & 0o022:
         raise LSMError(f"refused: the folder is writable by others (mode {stat.S_IMODE(st.st_mode):o}); "
-                       f"expected 0700 or 0755", path=path, field=field)
+                       f"expected 0700 or 0755 (chmod go-w)", path=path, field=field)
 
 
 def private_dir(path: str | Path, *, below: str | Path | None = None, create: bool = False,
