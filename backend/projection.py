@@ -22,9 +22,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import scipy.linalg
+import torch
 
 from .errors import LSMError
+from .threads import torch_threads
 
 METHODS = ("pca", "umap")
 DEFAULT_SIZE = 20_000
@@ -73,10 +74,10 @@ class PCA:
 def pca(x: np.ndarray, *, components: int = 2) -> PCA:
     """Exact PCA of the rows of ``x`` (M, D): eigenvectors of the covariance, largest first, signs fixed.
 
-    The covariance (D x D) is the float32 product of the centred data, solved in float64 for its
-    ``components`` largest eigenpairs only (``scipy.linalg.eigh``, subset): exact where a randomised
-    SVD is not, and about 0.1 s for 20k rows of 384-d features, where a thin SVD of the data takes
-    several seconds on this machine.
+    The covariance (D x D) is the float32 product of the centred data, decomposed in float64
+    (``torch.linalg.eigh``, one thread): exact where a randomised SVD (``torch.pca_lowrank``) is
+    not, and about 0.2 s for 20k rows of 384-d features on this shared machine, where a thin SVD
+    of the data took 5 s.
     """
     x = np.asarray(x, np.float32)
     if x.ndim != 2 or x.shape[0] < 2:
@@ -84,17 +85,18 @@ def pca(x: np.ndarray, *, components: int = 2) -> PCA:
     k = int(components)
     if not 1 <= k <= x.shape[1]:
         raise LSMError(f"components must be in 1..{x.shape[1]}, got {k}", field="components")
-    mean = x.mean(axis=0, dtype=np.float64)
-    xc = x - mean.astype(np.float32)
-    cov = (xc.T @ xc).astype(np.float64) / (x.shape[0] - 1)
-    d = cov.shape[0]
-    w, v = scipy.linalg.eigh(cov, subset_by_index=[d - k, d - 1], driver="evr")
-    order = np.argsort(w)[::-1]
-    comp = v[:, order].T  # (K, D), largest variance first
+    with torch_threads(1):  # several BLAS threads on shared cores are slower and erratic (backend/threads.py)
+        t = torch.from_numpy(np.ascontiguousarray(x))
+        mean = t.mean(dim=0, dtype=torch.float64)
+        xc = t - mean.to(torch.float32)
+        cov = (xc.T @ xc).to(torch.float64) / (x.shape[0] - 1)
+        w, v = torch.linalg.eigh(cov)  # ascending
+    w, v, mean = w.numpy(), v.numpy(), mean.numpy()
+    comp = v[:, ::-1][:, :k].T.copy()  # (K, D), largest variance first
     big = np.argmax(np.abs(comp), axis=1)
     comp *= np.where(comp[np.arange(k), big] < 0, -1.0, 1.0)[:, None]
-    var = np.clip(w[order], 0.0, None)
-    total = float(np.trace(cov))
+    var = np.clip(w[::-1][:k], 0.0, None)
+    total = float(np.clip(w, 0.0, None).sum())
     return PCA(mean.astype(np.float32), comp.astype(np.float32), var, var / total if total > 0 else np.zeros(k))
 
 

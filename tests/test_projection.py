@@ -22,7 +22,7 @@ from _browser import call, camera_preset, near, session, shot, submit_query, vie
 from _server import session_headers
 
 from app.viewer import colours as C
-from backend.projection import inside_polygon, pca, project, subsample, unit_rows
+from backend.projection import METHODS, available_methods, inside_polygon, pca, project, subsample, unit_rows
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -106,6 +106,7 @@ def test_projection_api(dash, maps):
         assert p["map_id"] == "room01_sim-a" and p["method"] == "pca" and p["n_voxels"] == m.n
         assert p["n_sample"] == min(m.n, 20_000) == len(p["x"]) == len(p["y"]) == len(p["rows"])
         assert "PCA" in p["description"] and f"{m.n:,}" in p["description"]
+        assert p["methods"] == list(METHODS) and "pca" in p["available_methods"]
         assert p["labels"] == m.labels[p["rows"]].tolist()
         assert {x["label"] for x in p["legend"]} >= {"sofa", "wall", "floor"}
         assert all(x["color"] == m.label_set.colors[x["id"]] for x in p["legend"])  # the one palette
@@ -185,6 +186,8 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     page.wait_for_function("document.querySelector('#projection-card').dataset.seq", timeout=30_000)
     assert "PCA of all" in page.inner_text("#proj-desc") or "subsample" in page.inner_text("#proj-desc")
     page.locator("#projection-card").scroll_into_view_if_needed()
+    opts = page.eval_on_selector_all("#proj-method option", "els => els.map(e => [e.value, e.disabled])")
+    assert opts == [[k, k not in available_methods()] for k in METHODS]  # from the server's list
     camera_preset(page, "top")
     before = near(view_pixels(page), C.SELECTION, tol=25)
 

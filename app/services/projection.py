@@ -123,7 +123,7 @@ def view(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0
     m = projections.catalogue.get(map_id)
     out: dict[str, Any] = {
         "map_id": map_id, "map": projections.catalogue.info(map_id).name, "method": method,
-        "methods": list(available_methods()), "seed": p.seed, "n_sample": int(len(p.rows)), "n_voxels": p.n_total,
+        "methods": list(METHODS), "available_methods": list(available_methods()), "seed": p.seed, "n_sample": int(len(p.rows)), "n_voxels": p.n_total,
         "normalised": p.normalise, "places_every_voxel": p.places_every_voxel, "description": describe(p),
         "explained": _rounded(p.fit.explained_ratio) if p.fit is not None else None,
         "rows": p.rows.tolist(), "x": _rounded(p.xy[:, 0]), "y": _rounded(p.xy[:, 1]), "cached": cached}
@@ -187,8 +187,8 @@ def locate(projections: Projections, s: Any, map_id: str, row: int, *, method: s
                   "timing_ms": {"total": (time.perf_counter() - t0) * 1e3}})
 
 
-def region_rows(projections: Projections, m: LatentMap, p: Projection, polygon: Sequence[Sequence[float]], *,
-                every_voxel: bool = True) -> np.ndarray:
+def region_rows(m: LatentMap, p: Projection, polygon: Sequence[Sequence[float]], *, every_voxel: bool = True
+                ) -> np.ndarray:
     """Rows of the voxels whose projection lies inside ``polygon``: of the whole map when the method places
     every voxel (PCA) and ``every_voxel``, else of the subsample only."""
     poly = np.asarray(polygon, np.float64)
@@ -212,7 +212,7 @@ def select(projections: Projections, s: Any, *, polygon: Sequence[Sequence[float
     m = projections.catalogue.get(map_id)
     if polygon is not None:
         p, _ = projections.get(map_id, method=method, seed=seed, size=size)
-        sel_rows = region_rows(projections, m, p, polygon, every_voxel=every_voxel)
+        sel_rows = region_rows(m, p, polygon, every_voxel=every_voxel)
         scope = "map" if every_voxel and p.places_every_voxel else "subsample"
     else:
         sel_rows = np.asarray(list(rows), np.int64)

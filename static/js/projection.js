@@ -57,10 +57,22 @@ export async function loadProjection() {
   if (P.loading !== want) return;  // a newer request is on its way
   P.data = d; P.scores = null; P.pick = null;
   $("#proj-desc").textContent = d.description + (d.explained ? ` · PC1 ${fmt(100 * d.explained[0], 1)}%, PC2 ${fmt(100 * d.explained[1], 1)}% of the variance` : "");
-  const sel = $("#proj-method");
-  for (const o of sel.options) o.disabled = !d.methods.includes(o.value);
+  fillMethods(d);
   if (P.by !== "gt" && UI.lastQuery && UI.lastQuery.query) await fetchScores();
   await draw(t0, "drawn");
+}
+
+/** The method picker from the server's list (the ones this installation cannot run are disabled). */
+function fillMethods(d) {
+  const sel = $("#proj-method");
+  if (sel.options.length === d.methods.length) return;
+  sel.innerHTML = "";
+  for (const m of d.methods) {
+    const ok = d.available_methods.includes(m);
+    const o = new Option(m === "pca" ? "PCA" : `${m.toUpperCase()}${ok ? "" : " (needs the optional package)"}`, m);
+    o.disabled = !ok; sel.appendChild(o);
+  }
+  sel.value = P.method;
 }
 
 /** Load the projection of ``mapId`` unless it is shown or on its way (a map change sends "result" and "view"). */
@@ -74,7 +86,6 @@ async function fetchScores() {
 
 function traces() {
   const d = P.data, out = [];
-  const hover = (i) => `row ${d.rows[i]}`;
   if (P.by === "gt" || !P.scores) {
     if (P.by !== "gt") note("Run a query to colour by its score; showing ground-truth labels.");
     if (d.labels) {
@@ -167,7 +178,9 @@ async function selected(ev) {
     const r = await timed("POST", "/api/projection/selection", { polygon: poly, method: P.method });
     const card = $("#projection-card");
     card.dataset.selected = String(r.n_selected);
-    note(`${fmtInt(r.n_selected)} voxels of the map inside the region (every voxel placed by the projection, not only the plotted ones) are lit in the 3D view.`);
+    note(r.scope === "map"
+      ? `${fmtInt(r.n_selected)} voxels of the map lie inside the region (every voxel, not only the plotted ones): lit in the 3D view.`
+      : `${fmtInt(r.n_selected)} plotted voxels inside the region: lit in the 3D view.`);
     done(t0, "selected");
   } catch (e) { toast(e.message); }
 }

@@ -11,7 +11,7 @@ from typing import Annotated, Literal, Optional
 from fastapi import APIRouter, Query
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.projection import DEFAULT_SIZE
+from backend.projection import DEFAULT_SIZE, METHODS
 
 from app.services import projection as P
 
@@ -19,7 +19,7 @@ from ..deps import MutableDep, ServicesDep, ShownDep
 
 router = APIRouter(prefix="/api", tags=["projection"])
 
-Method = Annotated[Literal["pca", "umap"], Query(description="pca (default), or umap when umap-learn is installed")]
+Method = Annotated[Literal[METHODS], Query(description="pca (default), or umap when umap-learn is installed")]
 Seed = Annotated[int, Query(ge=0, lt=2**32, description="seed of the voxel subsample")]
 Size = Annotated[int, Query(ge=2, le=P.MAX_SIZE, description="voxels in the subsample")]
 
@@ -31,7 +31,7 @@ class ProjectionSelectionRequest(BaseModel):
     rows: Optional[list[Annotated[int, Field(ge=0)]]] = Field(None, description="or the map rows to select")
     every_voxel: bool = Field(True, description="a region selects every voxel of the map inside it (PCA places them "
                                                 "all), not only the subsample's")
-    method: Literal["pca", "umap"] = "pca"
+    method: Literal[METHODS] = "pca"
     seed: int = Field(0, ge=0, lt=2**32)
     size: int = Field(DEFAULT_SIZE, ge=2, le=P.MAX_SIZE)
 
