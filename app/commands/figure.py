@@ -101,10 +101,17 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+class _Parser(argparse.ArgumentParser):
+    """A family's parser: a bad flag or value is one LSMError line (exit 2), like every other error."""
+
+    def error(self, message: str):
+        raise LSMError(message, field=self.prog)
+
+
 def family_parser(name: str) -> argparse.ArgumentParser:
     """The argument parser of figure family ``name``."""
     help_, add, _ = FAMILIES[name]
-    p = argparse.ArgumentParser(prog=f"lsm figure {name}", description=help_)
+    p = _Parser(prog=f"lsm figure {name}", description=help_)
     add(p)
     _common(p)
     return p
@@ -122,6 +129,6 @@ def run(args) -> int:
     p = family_parser(name)
     try:
         sub = p.parse_args(args.rest)
-    except SystemExit as e:  # argparse printed its usage or help; its exit code (2 for a bad flag)
+    except SystemExit as e:  # --help
         return int(e.code or 0)
     return FAMILIES[name][2](sub)
