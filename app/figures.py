@@ -483,7 +483,7 @@ def styled(fig: go.Figure, *, style: str = "paper", width_in: float = 3.5, heigh
             rows, used = rows + 1, 0.0
         used += w
     m = f.layout.margin
-    f.update_layout(width=round(width_px), height=round(height_in * 96),
+    f.update_layout(width=width_px, height=height_in * 96,
                     font=dict(family=FONT["family"], size=px, color="#000"),
                     legend=dict(font=dict(size=px), orientation="h", xref="container", x=0, xanchor="left", yref="container", y=0,
                                 yanchor="bottom", tracegroupgap=0, traceorder="normal"),

@@ -126,7 +126,7 @@ def render_images(figs: Mapping[str, go.Figure], folder: str | Path, *, formats=
                 fig = figs[name]
                 w = fig.layout.width or FIG_SIZE.get(name, (1000, None))[0] or 1000
                 h = fig.layout.height or 500
-                opts = {"format": fmt, "width": int(w), "height": int(h)}
+                opts = {"format": fmt, "width": float(w), "height": float(h)}  # fractional px: exact inches
                 if fmt == "png":
                     opts["scale"] = png_scale
                 data = await k.calc_fig(fig, opts=opts)
