@@ -321,9 +321,16 @@ def _formats(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(f.strip().lower().lstrip(".") for f in text.split(",") if f.strip()))
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad flag or value is one LSMError line (exit 2), as for every `lsm figure` family."""
+
+    def error(self, message: str):
+        raise LSMError(message, field=self.prog)
+
+
 def eval_parser() -> argparse.ArgumentParser:
     """The arguments of ``lsm figure EVAL_DIR`` (after the folder)."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="lsm figure EVAL_DIR",
         description="Every figure of the paper and Table I from an `lsm eval` output folder, read back from its "
                     "summary.json (nothing is re-run): PDF and SVG (vector) and PNG at --dpi, a caption .txt and "
@@ -347,7 +354,7 @@ def run_cli(eval_dir: str, argv: Sequence[str]) -> int:
     p = eval_parser()
     try:
         a = p.parse_args(list(argv))
-    except SystemExit as e:  # argparse printed its usage line
+    except SystemExit as e:  # --help
         return int(e.code or 0)
     only = tuple(o.strip() for o in a.only.split(",") if o.strip())
     out = Path(a.out) if a.out else Path(eval_dir) / f"figures-{a.style}"

@@ -95,8 +95,9 @@ def register(sub) -> None:
                        description="Figures for papers, rendered headless and deterministic. "
                                    + " ".join(f"`lsm figure {k} ...`: {v[0]}." for k, v in FAMILIES.items())
                                    + " See docs/figures.md.")
-    p.add_argument("what", metavar="|".join(FAMILIES), help="which figure: " + "; ".join(
-        f"{k}: {v[0]}" for k, v in FAMILIES.items()))
+    p.add_argument("what", metavar="|".join(FAMILIES) + "|EVAL_DIR", help="which figure: " + "; ".join(
+        f"{k}: {v[0]}" for k, v in FAMILIES.items()) + "; or an `lsm eval` output folder: every figure of the paper "
+        "and Table I from its tables (lsm figure EVAL_DIR --help)")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="the figure's arguments (lsm figure FAMILY --help)")
     p.set_defaults(func=run)
 
@@ -121,10 +122,15 @@ def family_of(what: str) -> str:
     """The figure family the first positional names."""
     if what in FAMILIES:
         return what
-    raise LSMError(f"unknown figure {what!r}; expected one of {', '.join(FAMILIES)}", field="FIGURE")
+    raise LSMError(f"unknown figure {what!r}; expected one of {', '.join(FAMILIES)} or an `lsm eval` output folder",
+                   field="FIGURE")
 
 
 def run(args) -> int:
+    if args.what not in FAMILIES and Path(args.what).is_dir():  # lsm figure EVAL_DIR [options]
+        from app.figure_eval import run_cli
+
+        return run_cli(args.what, args.rest)
     name = family_of(args.what)
     p = family_parser(name)
     try:
