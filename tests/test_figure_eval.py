@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from _browser import ARTIFACTS, C, browser, dash, maps, page, rerun_with, submit_query, tabs  # noqa: F401 - fixtures
 from _server import make_room_map
 from app import figure_eval as FE
 from app import figures as F
@@ -183,3 +184,37 @@ def test_slides_style_only_and_errors(eval_dir, tmp_path):
     assert p.returncode == 2 and "summary.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     p = lsm("figure", eval_dir, "--only", "violin", "--out", tmp_path / "x", check=False)
     assert p.returncode == 2 and "--only" in p.stderr and "violin" in p.stderr
+
+
+# ------------------------------------------------------------------------------ the page's charts
+
+
+@pytest.mark.browser
+@pytest.mark.timeout(600)
+def test_page_charts_keep_marks_apart_and_name_their_files(page):
+    """The query panels in headless Chromium: the PR legend is below the plot (not over the curve),
+    the tau / F1* / Otsu labels sit in rows of their own above the histogram, no mark uses the
+    match / non-match or TP / FP / FN colours, and the PNG / SVG buttons name the file after the
+    chart and the query."""
+    submit_query(page, "sofa")
+    rerun_with(page, lambda: page.select_option("#mode", "threshold"))
+    page.wait_for_function("document.querySelector('#pr-plot').data && document.querySelector('#hist-plot').data"
+                           " && document.querySelector('#hist-plot').layout.annotations.length >= 2", timeout=60_000)
+    pr = page.evaluate("(() => { const e = document.querySelector('#pr-plot');"
+                       " return {legend: e.layout.legend, data: e.data.map(t => [t.name, t.line && t.line.color,"
+                       " t.marker && t.marker.color])}; })()")
+    assert pr["legend"]["y"] < 0 and pr["legend"]["yanchor"] == "top"  # under the plot area and its axis title
+    reserved = {F.MATCH, F.NON_MATCH} | {C.hex_of(c) for c in (C.TP, C.FP, C.FN)}
+    colours = {c for _, line, marker in pr["data"] for c in (line, marker) if isinstance(c, str)}
+    assert colours and not colours & reserved, colours
+    assert pr["data"][0][0].startswith("PR curve of the cosine score")
+    ann = page.evaluate("document.querySelector('#hist-plot').layout.annotations")
+    assert all(a["y"] == 1 and a["yanchor"] == "bottom" for a in ann)  # above the plot area, off the bars
+    assert len({a["yshift"] for a in ann}) == len(ann)  # one row each
+    assert any(a["text"].startswith("F1*") for a in ann) and any(a["text"].startswith("Otsu") for a in ann)
+    for plot in ("pr-plot", "hist-plot"):
+        page.locator(f"#{plot}").screenshot(path=str(ARTIFACTS / f"figure_eval_{plot}.png"))
+    for plot, name in (("pr-plot", "pr_curve_sofa"), ("hist-plot", "score_histogram_sofa")):
+        with page.expect_download(timeout=60_000) as dl:
+            page.click(f'.plot-tools[data-plot="{plot}"] button:has-text("SVG")')
+        assert dl.value.suggested_filename == f"{name}.svg"

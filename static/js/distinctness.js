@@ -41,7 +41,9 @@ export async function refreshEval() {
     // under Plotly leaves a blank panel on the next refresh)
     if (!el.data) el.innerHTML = "";
     const layout = Object.assign({}, f.layout || {}, { autosize: true, font: FONT, paper_bgcolor: "#fff", plot_bgcolor: "#fff" });
-    layout.margin = { l: 56, r: 14, t: k === "box" ? 40 : 24, b: k === "box" ? 120 : 118 };
+    // rows of text the figure puts above its plot (the intra means, one row per method; notes)
+    const above = new Set((layout.annotations || []).filter((a) => a.yref === "paper" && a.y >= 1).map((a) => a.y.toFixed(3))).size;
+    layout.margin = { l: 56, r: 14, t: (k === "box" ? 40 : 24) + 14 * above, b: k === "box" ? 120 : 118 };
     layout.legend = k === "box" ? Object.assign({}, layout.legend || {}, { font: { size: 10 } })
       : { orientation: "h", x: 0, xanchor: "left", y: -0.3, yanchor: "top", font: { size: 9.5 } };
     for (const ax of Object.keys(layout).filter((a) => /^xaxis\d*$/.test(a)))
