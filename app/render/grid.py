@@ -202,7 +202,7 @@ def row_label(m) -> str:
 
 def figure_queries(maps: Sequence[str | Path], params: Sequence, *, out: str | Path, encoder: str | None = None,
                    force_encoder: bool = False, view: str = "top", height_cut="auto", rgb_tint: bool = False,
-                   dpi: float = 300.0, width: str = "column", rasterise=None) -> Path:
+                   dpi: float = 300.0, width: str = "column") -> Path:
     """Write the query grid of ``maps`` (paths) x ``params`` (one :class:`QueryParams` per column,
     as `lsm query` builds them) to ``out``; returns the path. Every input is checked before the
     work: the output path, the width, the view, the queries, each map and its encoder."""
@@ -213,7 +213,6 @@ def figure_queries(maps: Sequence[str | Path], params: Sequence, *, out: str | P
     from backend.query import SegmentationCache, get_mode, run
 
     from .panel import MapView, aspect_of, frame_for
-    from .raster import rasterise_splat
     from .voxels import camera_of
 
     out = Path(out)
@@ -239,7 +238,7 @@ def figure_queries(maps: Sequence[str | Path], params: Sequence, *, out: str | P
         raise LSMError(f"{lay.width_in:g} x {lay.height / CSS_PX_PER_IN:.1f} in at {dpi:g} dpi is more than "
                        f"{MAX_PIXELS / 1e6:.0f} Mpx; lower --dpi or --width", field="--dpi")
     frame = frame_for(views, width=lay.panel_pixels(dpi)[0], height=lay.panel_pixels(dpi)[1])
-    panels = [[v.render(mask, frame, rgb_tint=rgb_tint, rasterise=rasterise or rasterise_splat) for mask in masks]
+    panels = [[v.render(mask, frame, rgb_tint=rgb_tint) for mask in masks]
               for _, masks, v in rows]
     fig = grid_figure(panels, [label for label, _, _ in rows], texts, lay)
     return export(fig, out, dpi=dpi)

@@ -68,9 +68,9 @@ class MapView:
             base = np.where(mask[:, None], base, base * (0.45 + 0.75 * lum)[:, None])
         return np.clip(base[self.faces.rows] * self.faces.shade[:, None], 0.0, 1.0)
 
-    def render(self, mask: np.ndarray, frame: Frame, *, rgb_tint: bool = False, rasterise=rasterise_splat) -> np.ndarray:
+    def render(self, mask: np.ndarray, frame: Frame, *, rgb_tint: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 picture of this map with ``mask`` (N,) as matches, white background."""
-        rgb, depth = rasterise(self.faces, self.colours(mask, rgb_tint=rgb_tint), frame)
+        rgb, depth = rasterise_splat(self.faces, self.colours(mask, rgb_tint=rgb_tint), frame)
         dark = edge_darkening(depth, scale=self.m.cell_size)
         empty = ~np.isfinite(depth)
         out = np.where(empty[..., None], 1.0, rgb * dark[..., None])

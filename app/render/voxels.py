@@ -57,12 +57,12 @@ class Camera:
 
 
 def camera_of(view: str) -> Camera:
-    """``top`` (straight down, north up), ``oblique`` (from the south-west, 50 degrees down) or a
+    """``top`` (straight down, north up), ``oblique`` (from the south-west, 62 degrees down) or a
     CAMERA.json file ``{"azimuth": deg, "elevation": deg}``."""
     if view == "top":
         return Camera.from_angles(0.0, 90.0, "top")
     if view == "oblique":
-        return Camera.from_angles(35.0, 50.0, "oblique")
+        return Camera.from_angles(35.0, 62.0, "oblique")
     p = Path(view)
     if p.suffix.lower() != ".json":
         raise LSMError(f"unknown view {view!r}; expected top, oblique or a CAMERA.json file", field="--view")
