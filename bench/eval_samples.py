@@ -1,4 +1,5 @@
-"""Benchmark: `lsm eval` on the default sample set (6 houses x 2 simulated methods at 0.05 m).
+"""Benchmark: `lsm eval` on the default sample set (6 houses x 2 simulated methods at 0.05, 0.1 and 0.2 m;
+the 0.05 m maps are evaluated, the others are the built levels of their resolution sweeps).
 
 Uses the maps in --maps (default sample_maps/; generated there with the default `lsm samples`
 arguments when missing), runs the same code path as the command line (`lsm eval MAPS --out TMP`)

@@ -1,8 +1,10 @@
-"""Simulated sample maps: determinism, ground truth, and that the simulation is neither trivial nor broken.
+"""Simulated sample maps: determinism, ground truth, that the simulation is neither trivial nor broken,
+and that `lsm eval` on them shows the paper's findings (issue 11 §3; sample_maps/README.md lists them).
 
 Real parts throughout: houses from trimesh primitives, features from the bundled minilm encoder's
 embeddings of the captions. Kept small: one one-room house (at 0.02 m and 0.2 m), one house of the
-default set at the default 0.05 m, and a 2-house set at 0.2 m.
+default set at the default 0.05 m, a 2-house set at 0.2 m, and the first 2 houses of the default set at
+its three cell sizes, evaluated once (``findings``: it shows the default set's findings, README).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from backend.evaluation import evaluate
 from backend.io import read_map
 from backend.labels import UNLABELED, VOID, mpcat40
 from backend.metrics import aggregate, average_precision, confusion_counts
@@ -49,6 +52,19 @@ def house_maps(minilm):
     """house00 of the default set at the default 0.05 m, both methods."""
     h = make_house(house_seeds(0, 1)[0], name="house00")
     return h, {meth: simulate(h, meth, 0.05, 0, minilm) for meth in METHODS}
+
+
+@pytest.fixture(scope="module")
+def findings(tmp_path_factory, minilm):
+    """The first 2 houses of the default set, at its default cell sizes, and `lsm eval`'s result on them
+    (segmentation and VLMaps querying; the 0.1 and 0.2 m maps are built levels of the sweep)."""
+    out = tmp_path_factory.mktemp("findings")
+    rows = generate_samples(out, houses=2, seed=0, encoder=minilm)
+    maps = [read_map(out / r["file"]) for r in rows]
+    res = evaluate(maps, modes=("segmentation", "vlmaps"), jobs=2)
+    table = {(r["method"], r["mode"]): r for r in res.queryability_summary}
+    method_rows = {r["method"]: r for r in res.inter_summary if r["kind"] == "method"}
+    return out, rows, res, table, method_rows
 
 
 @pytest.fixture(scope="module")
@@ -209,31 +225,114 @@ def test_couch_retrieves_sofas(house_maps, minilm):
         assert average_precision(scores, truth) > 3 * truth.mean(), meth
 
 
-def test_boundary_bleeding_and_noise(room_maps, one_room, minilm):
-    """vlmaps-sim features are pulled towards neighbouring objects at boundaries, more than openscene-sim's."""
-    from backend.samples.features import caption_embeddings
-
+def test_boundary_bleeding(room_maps, one_room):
+    """vlmaps-sim's boundary mixing reaches further than openscene-sim's: near object boundaries a voxel takes a
+    larger share of its object term from other objects, and far from them (> 10 cm) almost none."""
     from scipy.spatial import cKDTree
 
-    emb = caption_embeddings(minilm)
-    own = np.stack([emb[o.caption] for o in one_room.objects])
+    from backend.samples.features import mixing_weights
+    from backend.samples.voxelise import voxelise
+
+    p = SimParams()
     m0 = room_maps[("vlmaps-sim", 0.02)]
+    vox = voxelise(one_room, 0.02, params=p, seed=0)
+    assert np.array_equal(vox.indices, m0.indices)
     near = np.zeros(m0.n, bool)  # voxels with a 6-neighbour of another object
     for off in np.vstack([np.eye(3, dtype=np.int32), -np.eye(3, dtype=np.int32)]):
         nb = m0.lookup(m0.indices + off)
         near |= (nb >= 0) & (m0.instances[np.maximum(nb, 0)] != m0.instances)
     dist, _ = cKDTree(m0.indices[near]).query(m0.indices, distance_upper_bound=5.0)
-    far = ~np.isfinite(dist)  # more than 5 voxels (10 cm) from any object boundary
+    far = ~np.isfinite(dist)
     assert near.sum() > 1000 and far.sum() > 1000
-    gaps = {}
+    foreign = {}
     for meth in METHODS:
-        m = room_maps[(meth, 0.02)]
-        assert np.array_equal(m.instances, m0.instances)
-        f = m.features.astype(np.float32)
-        cos = np.einsum("ij,ij->i", f, own[m.instances - 1]) / m.norms
-        gaps[meth] = float(cos[far].mean() - cos[near].mean())
-        assert gaps[meth] > 0, meth
-    assert gaps["vlmaps-sim"] > gaps["openscene-sim"], gaps
+        W = mixing_weights(vox, p.get("bleed_sigma_m", meth), p.get("bleed_mix", meth))
+        own = np.asarray(W[np.arange(vox.n), vox.obj]).ravel()
+        foreign[meth] = (float((1 - own[near]).mean()), float((1 - own[far]).mean()))
+        assert foreign[meth][0] > 5 * foreign[meth][1], (meth, foreign[meth])
+    assert foreign["vlmaps-sim"][0] > 1.5 * foreign["openscene-sim"][0], foreign
+
+
+# ------------------------------------------------------------------------------------------ the paper's findings
+VL, OS = "vlmaps-sim", "openscene-sim"
+
+
+def test_default_set_has_every_cell_size_and_eval_uses_them(findings):
+    _, rows, res, _, _ = findings
+    assert sorted({r["cell_size"] for r in rows}) == [0.05, 0.1, 0.2] and len(rows) == 12
+    # the 0.05 m maps are evaluated; the 0.1 and 0.2 m ones are the built levels of their sweeps
+    assert sorted(m["map"] for m in res.maps) == sorted(f"house0{k}_{m}_0.05" for k in (0, 1) for m in (VL, OS))
+    for m in res.maps:
+        assert m["sweep_maps"] == [m["map"].replace("_0.05", "_0.1"), m["map"].replace("_0.05", "_0.2")]
+    assert {r["source"] for r in res.resolution} == {"built"}
+    assert {r["map"] for r in res.queryability} == {m["map"] for m in res.maps}
+
+
+def test_finding_segmentation(findings):
+    """Semantic segmentation: openscene-sim above vlmaps-sim by 0.05-0.15 macro F1 (paper: OpenScene higher)."""
+    _, _, _, t, _ = findings
+    gap = t[(OS, "segmentation")]["f1"] - t[(VL, "segmentation")]["f1"]
+    assert 0.05 <= gap <= 0.15, gap
+
+
+def test_finding_vlmaps_querying(findings):
+    """VLMaps querying (against "other"): vlmaps-sim 0.3-0.5 F1, openscene-sim 0.1-0.25, both high recall and
+    low precision (paper: VLMaps 0.425 / 0.367, OpenScene 0.174 / 0.111)."""
+    _, _, _, t, _ = findings
+    vl, os_ = t[(VL, "vlmaps")], t[(OS, "vlmaps")]
+    assert 0.3 <= vl["f1"] <= 0.5 and 0.1 <= os_["f1"] <= 0.25, (vl["f1"], os_["f1"])
+    for r in (vl, os_):
+        assert r["recall"] >= 0.7 and r["precision"] <= 0.35, r
+
+
+def test_finding_intra_map_ratios(findings):
+    """Intra-map dispersion ratios: openscene-sim lower on average by >= 0.05; vlmaps-sim has (rare) ratios above 1,
+    floor or table among them; openscene-sim at most 2 (paper: VLMaps has many classes above 1, floor and table
+    among them)."""
+    _, _, res, _, mr = findings
+    assert mr[VL]["mean_intra_ratio"] - mr[OS]["mean_intra_ratio"] >= 0.05, (mr[VL], mr[OS])
+    above = {meth: [r["label"] for r in res.intra if r["method"] == meth and r["ratio"] > 1] for meth in (VL, OS)}
+    assert len(above[VL]) >= 3 and {"floor", "table"} & set(above[VL]), above
+    assert len(above[OS]) <= 2, above
+    assert len(above[VL]) <= 0.2 * mr[VL]["n_labels"]  # rare
+    assert mr[VL]["n_above_one"] == len(above[VL])
+
+
+def test_finding_medians_ratio(findings):
+    """W2 separation ratio (median non-matching / matching): openscene-sim at least twice vlmaps-sim's
+    (paper: 6.31 / 3.78 vs 2.07 / 1.42)."""
+    _, _, _, _, mr = findings
+    assert mr[OS]["ratio"] >= 2 * mr[VL]["ratio"], (mr[OS]["ratio"], mr[VL]["ratio"])
+    assert mr[VL]["ratio"] > 1.2
+
+
+def test_finding_resolution(findings):
+    """Maps built at each cell size: vlmaps-sim's segmentation F1 stays within a band of +-0.05 over the sweep,
+    openscene-sim is best at its finest cell and loses >= 0.15 by 0.2 m (trained at one resolution)."""
+    _, _, res, _, _ = findings
+    f1 = {(r["method"], r["cell_size"]): r["f1"] for r in res.resolution if r["mode"] == "segmentation"}
+    vl = [f1[(VL, c)] for c in (0.05, 0.1, 0.2)]
+    os_ = [f1[(OS, c)] for c in (0.05, 0.1, 0.2)]
+    assert max(vl) - min(vl) <= 0.10, vl
+    assert os_[0] == max(os_) and os_[0] - os_[2] >= 0.15, os_
+
+
+def test_finding_queries_on_sofas(findings, minilm):
+    """Free-text queries on house00 (VLMaps querying): "sofa", "couch" and "white sofa" cover the sofas with both
+    methods; openscene-sim's masks also take most of the rest of the map (no catch-all class), vlmaps-sim's
+    much less; "relax" gives nothing with either."""
+    out, rows, _, _, _ = findings
+    maps = {r["method"]: read_map(out / r["file"]) for r in rows if r["house"] == "house00" and r["cell_size"] == 0.05}
+    for q in ("sofa", "couch", "white sofa"):
+        got = {}
+        for meth, m in maps.items():
+            mask = run_query(m, q, minilm, mode="vlmaps").mask
+            truth = m.labels == SOFA
+            got[meth] = ((mask & truth).sum() / truth.sum(), mask.mean())
+        assert got[VL][0] >= 0.9 and got[OS][0] >= 0.9, (q, got)
+        assert got[OS][1] > 2 * got[VL][1], (q, got)
+    for meth, m in maps.items():
+        assert run_query(m, "relax", minilm, mode="vlmaps").mask.mean() < 0.01, meth
 
 
 def test_unknown_method_and_bad_cell_size(one_room, minilm, tmp_path):
@@ -259,6 +358,21 @@ def test_cli(tmp_path, capsys):
     man = json.loads((out / "manifest.json").read_text())
     assert [r["file"] for r in man["maps"]] == ["house00_openscene-sim_0.2.lsm.h5"] and man["args"]["seed"] == 3
     assert sorted(p.name for p in out.iterdir()) == ["house00_openscene-sim_0.2.lsm.h5", "manifest.json"]
+    assert man["args"]["cell_sizes"] == [0.2] and man["version"] == 2
+    # several sizes, each simulated (the house is the same, its voxels are not re-voxelised)
+    two = tmp_path / "two"
+    assert main(["samples", "--out", str(two), "--houses", "1", "--cell-sizes", "0.2,0.1", "--methods",
+                 "vlmaps-sim", "--quiet"]) == 0
+    man = json.loads((two / "manifest.json").read_text())
+    assert [r["file"] for r in man["maps"]] == ["house00_vlmaps-sim_0.1.lsm.h5", "house00_vlmaps-sim_0.2.lsm.h5"]
+    assert man["args"]["cell_sizes"] == [0.1, 0.2]
+    fine, coarse = (read_map(two / r["file"]) for r in man["maps"])
+    assert fine.cell_size == 0.1 and coarse.cell_size == 0.2 and coarse.n < fine.n / 2
+    assert fine.meta.scene == coarse.meta.scene == "house00"
+    with pytest.raises(SystemExit) as e:
+        main(["samples", "--out", str(two), "--cell-size", "0.1", "--cell-sizes", "0.1,0.2"])
+    assert e.value.code == 2
+    capsys.readouterr()
     assert main(["samples", "--out", str(out), "--methods", "clip-sim"]) == 2
     assert "unknown method" in capsys.readouterr().err
     assert main(["samples", "--out", str(out), "--cell-size", "-1"]) == 2

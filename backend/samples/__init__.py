@@ -22,6 +22,7 @@ import numpy as np
 
 from ..encoders import get_encoder
 from ..errors import LSMError
+from ..evaluation.options import EvalOptions
 from ..io import write_map
 from ..io.atomic import write_text_atomic
 from ..latent_map import LatentMap, MapMeta
@@ -33,7 +34,7 @@ from .params import METHODS, SimParams, params_table
 from .voxelise import Voxels, voxelise
 
 __all__ = ["METHODS", "SimParams", "House", "SceneObject", "Voxels", "make_house", "voxelise", "simulate",
-           "generate_samples", "house_seeds", "map_filename", "params_table", "all_captions", "STYLES",
+           "generate_samples", "default_cell_sizes", "house_seeds", "map_filename", "params_table", "all_captions", "STYLES",
            "MANIFEST", "SIMULATED_NOTE"]
 
 MANIFEST = "manifest.json"
@@ -89,14 +90,43 @@ def simulate(house: House, method: str, cell_size: float, seed: int = 0, encoder
     return LatentMap(vox.indices, feats, cs, vox.origin, labels, instances, vox.rgb, weights, meta)
 
 
-def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float = 0.05, seed: int = 0,
-                     methods: Sequence[str] = METHODS, params: SimParams | None = None, encoder=None,
-                     progress: Progress = None) -> list[dict]:
-    """Write one ``.lsm.h5`` per (house, method) and ``manifest.json`` to ``out_dir``.
+def default_cell_sizes() -> tuple[float, ...]:
+    """The cell sizes of the default sample set: those of the evaluation's resolution sweep
+    (``EvalOptions.resolutions``), so ``lsm eval`` compares maps simulated at each size."""
+    return tuple(float(c) for c in EvalOptions().resolutions)
 
-    Returns the manifest rows (house, method, encoder, cell_size, seed, n_voxels, file, ...).
-    Same arguments give byte-identical files. ``progress(fraction, message)`` may return False
-    to cancel (raises :class:`backend.errors.Cancelled`).
+
+def _cell_sizes(cell_sizes: Sequence[float] | None, cell_size: float | None) -> list[float]:
+    if cell_sizes is not None and cell_size is not None:
+        raise LSMError("give cell_sizes or cell_size, not both", field="cell_sizes")
+    sizes = default_cell_sizes() if cell_sizes is None and cell_size is None else (
+        (cell_size,) if cell_size is not None else tuple(cell_sizes))
+    out: list[float] = []
+    for c in sizes:
+        try:
+            c = float(c)
+        except (TypeError, ValueError):
+            raise LSMError(f"cell size {c!r} is not a number; expected metres, e.g. 0.05", field="cell_sizes") from None
+        if not (0.005 <= c <= 1.0):
+            raise LSMError(f"cell size {c:g} m is out of range; expected 0.005 to 1.0 m", field="cell_sizes")
+        if all(abs(c - o) > 1e-9 for o in out):
+            out.append(c)
+    if not out:
+        raise LSMError("no cell size given; expected one or more, e.g. 0.05,0.1,0.2", field="cell_sizes")
+    return sorted(out)
+
+
+def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_sizes: Sequence[float] | None = None,
+                     cell_size: float | None = None, seed: int = 0, methods: Sequence[str] = METHODS,
+                     params: SimParams | None = None, encoder=None, progress: Progress = None) -> list[dict]:
+    """Write one ``.lsm.h5`` per (house, cell size, method) and ``manifest.json`` to ``out_dir``.
+
+    ``cell_sizes`` (default :func:`default_cell_sizes`: 0.05, 0.1 and 0.2 m) are simulated
+    separately, each map built at its own size as a real mapping run would be (``lsm eval`` then
+    uses them in its resolution sweep instead of re-voxelising the finest); ``cell_size`` is the
+    one-size alias. Returns the manifest rows (house, method, encoder, cell_size, seed, n_voxels,
+    file, ...). Same arguments give byte-identical files. ``progress(fraction, message)`` may
+    return False to cancel (raises :class:`backend.errors.Cancelled`).
     """
     methods = list(dict.fromkeys(methods))
     bad = [m for m in methods if m not in METHODS]
@@ -105,8 +135,7 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float =
                        field="methods")
     if not isinstance(houses, (int, np.integer)) or houses < 1 or houses > 100:
         raise LSMError(f"houses must be 1 to 100, got {houses}", field="houses")
-    if not (0.005 <= float(cell_size) <= 1.0):
-        raise LSMError(f"cell size {cell_size} m is out of range; expected 0.005 to 1.0 m", field="cell_size")
+    sizes = _cell_sizes(cell_sizes, cell_size)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise LSMError("expected a directory for the sample maps", path=out)
@@ -117,26 +146,31 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_size: float =
         encoder = get_encoder("minilm")
     caption_embeddings(encoder)
     rows: list[dict] = []
-    steps = houses * len(methods)
+    # work is about proportional to the voxel count, which goes as 1 / cell^2
+    cost = [(1.0 / c) ** 2 for c in sizes]
+    total = houses * len(methods) * sum(cost)
+    done = 0.0
     for k, hs in enumerate(house_seeds(seed, houses)):
         name = f"house{k:02d}"
-        tick(progress, k * len(methods) / steps, f"{name}: building")
+        tick(progress, done / total, f"{name}: building")
         house = make_house(hs, name=name, params=p)
-        for j, method in enumerate(methods):
-            step = k * len(methods) + j
-            sub = scaled(progress, step / steps, (step + 0.9) / steps, prefix=f"{name} ")
-            m = simulate(house, method, cell_size, seed, encoder, params=p, progress=sub)
-            fname = map_filename(name, method, cell_size)
-            tick(progress, (step + 0.9) / steps, f"{name}: writing {fname}")
-            write_map(m, out / fname)
-            rows.append({"house": name, "method": method, "encoder": encoder.id, "cell_size": float(cell_size),
-                         "seed": int(seed), "n_voxels": m.n, "file": fname, "simulated": True,
-                         "house_seed": int(hs), "floor_area_m2": round(house.floor_area, 2),
-                         "n_objects": len(house.objects), "n_categories": len(house.categories())})
+        for cs, w in zip(sizes, cost):
+            for method in methods:
+                sub = scaled(progress, done / total, (done + 0.9 * w) / total, prefix=f"{name} ")
+                m = simulate(house, method, cs, seed, encoder, params=p, progress=sub)
+                fname = map_filename(name, method, cs)
+                tick(progress, (done + 0.9 * w) / total, f"{name}: writing {fname}")
+                write_map(m, out / fname)
+                done += w
+                rows.append({"house": name, "method": method, "encoder": encoder.id, "cell_size": float(cs),
+                             "seed": int(seed), "n_voxels": m.n, "file": fname, "simulated": True,
+                             "house_seed": int(hs), "floor_area_m2": round(house.floor_area, 2),
+                             "n_objects": len(house.objects), "n_categories": len(house.categories())})
+            house.cache.pop(("voxels", round(float(cs), 9), int(seed)), None)
         house.cache.clear()
     manifest = {
-        "format": "lsm-samples-manifest", "version": 1, "simulated": True, "note": SIMULATED_NOTE,
-        "args": {"houses": int(houses), "cell_size": float(cell_size), "seed": int(seed), "methods": methods},
+        "format": "lsm-samples-manifest", "version": 2, "simulated": True, "note": SIMULATED_NOTE,
+        "args": {"houses": int(houses), "cell_sizes": sizes, "seed": int(seed), "methods": methods},
         "maps": rows,
     }
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2, sort_keys=False) + "\n")

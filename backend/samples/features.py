@@ -1,19 +1,32 @@
 """The two simulated mapping methods: per-voxel features from caption embeddings, corrupted.
 
-For voxel i (owner object o, position p, n_i observations) with caption embeddings e (unit rows of
-the real text encoder) the stored feature is
+For voxel i (owner object o, position p, n_i observations) with object embeddings e (below) the
+stored feature is
 
-    signal_i = sum_k W_ik e_k  +  room_weight * c_room(i)
-    f_i      = norm_scale * mean_alpha_i * (signal_i + v * V(p_i) + s_obs * n_i^-gamma * eps_i)
-               / sqrt(|signal_i|^2 + v^2 + s_obs^2),        v = g * view_weight
+    signal_i = (1 - kappa) sum_k W_ik e_k + kappa ctx_i + room_weight c_room(i) + b t_bg
+    f_i      = norm_scale * mean_alpha_i * (signal_i + v_o V(p_i) + s_obs n_i^-gamma eps_i)
+               / sqrt(|signal_i|^2 + v_o^2 + s_obs^2),        v_o = g view_weight min(1, sqrt(A_o) / view_extent_m)
 
+- e_k, what the method makes of object k: its caption embedding (unit rows of the real text encoder)
+  drawn towards the prototype of its kind (``prototype_weight``: the mean embedding of every style of
+  its group; a 3D network loses colour and material), then towards the embedding of its class name
+  (``name_weight``: a closed-vocabulary classifier such as LSeg), then mixed with the same of the
+  most similar caption of another label by a share drawn in [0, g confusion] per object (whole-object
+  confusion of look-alikes).
 - W (boundary mixing): W = (1 - bleed_mix) * own + bleed_mix * bled, where ``own`` is the voxel's
   area share of each object surface inside it (several objects share a coarse voxel) and ``bled``
   is the same after a Gaussian blur of every object's surface area with standard deviation
   g * bleed_sigma_m (what image-based fusion does at object boundaries), both row-normalised.
-- c_room: the embedding of the room phrase ("a kitchen").
-- V(p): low-frequency view-dependent noise, sqrt(2/K) sum_k cos(w_k . p + phi_k) u_k with random
-  frequencies w_k ~ N(0, 1/view_length^2) and random unit directions u_k: smooth in space.
+- ctx_i (``context_weight`` kappa): the unit area-weighted mean of the embeddings of the *other*
+  objects within about ``context_sigma_m`` (a coarse grid fixed in metres): image features see the
+  whole image around a pixel, so a floor or a table top takes on what stands on it, differently in
+  every room.
+- c_room: the embedding of the room phrase ("a kitchen"); t_bg, weight b = ``background_weight``: the
+  embedding of ``background_text`` ("other"), LSeg's catch-all class, in every observation.
+- V(p): low-frequency view-dependent drift, sqrt(2/K) sum_k cos(w_k . p + phi_k) u_k with random
+  frequencies w_k ~ N(0, 1/view_length^2) and random unit directions u_k (a share
+  ``view_semantic_share`` in the caption span): smooth in space; its weight grows with the object's
+  visible area A_o up to ``view_extent_m`` (a floor is seen piecewise in images of different content).
 - eps_i: per-voxel noise of unit expected norm; a share ``semantic_share`` of its variance lies in
   the span of the caption vocabulary (semantic confusion: its top ``semantic_rank`` singular
   directions), the rest is isotropic, drawn in a random ``iso_rank``-dimensional orthonormal
@@ -23,7 +36,8 @@ the real text encoder) the stored feature is
 - n_i = 1 + Poisson(obs_per_m2 * area_i * coverage(p_i)); mean_alpha_i is the mean of n_i draws of
   alpha ~ U(alpha_min, 1): the norm behaves like a weighted running mean (noisy for few views).
 - g = 1 + deg(cell), deg = scale_sensitivity * |log10(cell / native_cell_m)|^scale_exponent: 1 for
-  vlmaps-sim, growing away from 0.02 m for openscene-sim (1.3 at 0.05 m, 3.0 at 0.2 m).
+  vlmaps-sim, growing away from 0.02 m for openscene-sim (1.4 at 0.05 m, 2.2 at 0.1 m, 3.5 at 0.2 m);
+  it multiplies the bleeding, the view drift, the noise and the confusion.
 
 Weights stored with the map: the sum of the observation confidences, n_i * mean_alpha_i.
 All arithmetic is float32 (numpy/torch GEMMs), chunked over voxels; the result is cast to float16.
@@ -47,7 +61,7 @@ from scipy.special import erf
 from ..errors import LSMError
 from ..progress import Progress, tick
 from ..threads import torch_threads
-from .catalogue import all_captions
+from .catalogue import STYLES, all_captions, label_of_group
 from .houses import House
 from .params import METHODS, SimParams
 from .voxelise import Voxels
@@ -55,7 +69,8 @@ from .voxelise import Voxels
 CHUNK = 32768
 _EMB: dict[str, dict[str, np.ndarray]] = {}
 _SVD: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-_EMB_LOCK = threading.Lock()
+_TEXT: dict[tuple, dict[str, np.ndarray]] = {}
+_EMB_LOCK = threading.RLock()
 
 __all__ = ["SimParams", "METHODS", "caption_embeddings", "simulate_features", "mixing_weights"]
 
@@ -143,6 +158,84 @@ def mixing_weights(vox: Voxels, sigma_m: float, mix: float) -> sp.csr_matrix:
     return sp.csr_matrix((1 - mix) * own + mix * _rownorm(bled), dtype=np.float32)
 
 
+def _texts_unit(encoder, texts: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Unit embeddings of ``texts``, encoded in one fixed batch (the same bits every time)."""
+    key = (encoder.id, texts)
+    with _EMB_LOCK:
+        if key not in _TEXT:
+            with one_torch_thread():
+                v = np.asarray(encoder.encode(list(texts)), np.float32)
+            v /= np.linalg.norm(v, axis=1, keepdims=True)
+            _TEXT[key] = dict(zip(texts, v))
+        return _TEXT[key]
+
+
+def _confusers(encoder) -> dict[str, tuple[str, str]]:
+    """For every object caption, the most similar caption (by embedding) of another mpcat40 label,
+    with its style group."""
+    emb = caption_embeddings(encoder)
+    caps = list(dict.fromkeys((st.caption, g) for g, styles in STYLES.items() for st in styles))
+    v = np.stack([emb[c] for c, _ in caps])
+    sim = v @ v.T
+    labs = np.array([label_of_group(g) for _, g in caps])
+    sim[labs[:, None] == labs[None, :]] = -np.inf
+    return {c: caps[int(np.argmax(sim[i]))] for i, (c, _) in enumerate(caps)}
+
+
+def _prototype(emb: dict[str, np.ndarray], group: str) -> np.ndarray:
+    """Unit mean of the caption embeddings of every style of a group: what its instances share
+    whatever their colour or material."""
+    v = np.mean([emb[st.caption] for st in STYLES[group]], axis=0)
+    return (v / np.linalg.norm(v)).astype(np.float32)
+
+
+def group_name(group: str) -> str:
+    """The category name of a style group in the simulated training vocabulary ("coffee_table" ->
+    "coffee table")."""
+    return group.replace("_", " ")
+
+
+GROUP_NAMES = tuple(group_name(g) for g in STYLES)
+
+
+def context_field(vox: Voxels, sigma_m: float, grid_m: float) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The surroundings of every voxel as a read-back matrix R (N, cells) and a grid G (cells, objects).
+
+    Every object's surface area is splatted trilinearly onto a coarse grid of ``grid_m`` cells fixed
+    in metres and blurred with a Gaussian of ``sigma_m`` (truncated at 3 sigma); ``R[i] @ G`` is the
+    blurred area of each object at voxel i (trilinear read-back): a smooth field that does not depend
+    on the voxel size. Sparse products only (deterministic sums).
+    """
+    pos = vox.positions.astype(np.float64) / grid_m
+    lo = np.floor(pos.min(axis=0)) - 1
+    rel = pos - lo - 0.5  # coarse cell c has its centre at c + 0.5
+    base = np.floor(rel).astype(np.int64)
+    frac = (rel - base).astype(np.float32)
+    shape = tuple(int(x) for x in base.max(axis=0) + 2)
+    rows, cols, vals = [], [], []
+    for corner in range(8):
+        d = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+        rows.append(np.arange(vox.n))
+        cols.append(np.ravel_multi_index(tuple((base + d).T), shape))
+        vals.append(np.prod(np.where(d == 1, frac, 1 - frac), axis=1))
+    R = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(vox.n, int(np.prod(shape))), dtype=np.float32)
+    splat = np.asarray((R.T @ vox.comp).todense(), np.float32).reshape(shape + (vox.comp.shape[1],))
+    s = sigma_m / grid_m
+    grid = ndimage.gaussian_filter(splat, sigma=(s, s, s, 0), mode="constant", truncate=3.0)
+    return R, grid.reshape(-1, grid.shape[-1])
+
+
+def _context(R: sp.csr_matrix, G: np.ndarray, owner: np.ndarray, e_obj: np.ndarray) -> np.ndarray:
+    """(m, D) unit vectors: the area-weighted mean caption embedding of the objects around each voxel
+    of a chunk (rows of R), its own object left out (a voxel's own evidence is its object term)."""
+    B = np.asarray(R @ G, np.float32)
+    B[np.arange(len(owner)), owner] = 0.0
+    c = B @ e_obj
+    n = np.linalg.norm(c, axis=1, keepdims=True)
+    return np.where(n > 1e-12, c / np.maximum(n, 1e-12), 0.0).astype(np.float32)
+
+
 def _fourier(rng: np.random.Generator, k: int, length: float) -> tuple[np.ndarray, np.ndarray]:
     return (rng.standard_normal((k, 3)) / length).astype(np.float32), rng.uniform(0, 2 * np.pi, k).astype(np.float32)
 
@@ -171,7 +264,27 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     emb = caption_embeddings(encoder)
     dim = encoder.dim
     objs = house.objects
-    e_obj = np.stack([emb[o.caption] for o in objs])
+    nu, pi, zeta = g("name_weight"), g("prototype_weight"), g("confusion")
+    names = _texts_unit(encoder, GROUP_NAMES) if nu > 0 else {}
+
+    def look(caption: str, group: str) -> np.ndarray:
+        """An object's embedding as the method sees it: its caption, drawn towards its class name
+        (closed-vocabulary training) and towards its kind's shape prototype (a 3D network)."""
+        v = emb[caption]
+        if pi > 0:
+            v = (1 - pi) * v + pi * _prototype(emb, group)
+        if nu > 0:
+            v = (1 - nu) * v + nu * names[group_name(group)]
+        return v / np.linalg.norm(v)
+
+    e_obj = np.stack([look(o.caption, o.group) for o in objs])
+    if zeta > 0:  # whole objects partly taken for the most similar thing of another category
+        conf = _confusers(encoder)
+        u = np.random.default_rng([int(seed), int(house.seed), mcode, 3]).uniform(0.0, 1.0, len(objs))
+        z = np.minimum(0.9, zeta * grow * u)[:, None].astype(np.float32)
+        e_obj = (1 - z) * e_obj + z * np.stack([look(*conf[o.caption]) for o in objs])
+        e_obj /= np.linalg.norm(e_obj, axis=1, keepdims=True)
+    e_obj = e_obj.astype(np.float32)
     room_vec = np.stack([emb[r.caption] for r in house.rooms])
     c_obj = np.stack([room_vec[list(o.rooms)].mean(axis=0) for o in objs])
     c_obj /= np.linalg.norm(c_obj, axis=1, keepdims=True)
@@ -186,8 +299,9 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     om_v, ph_v = _fourier(rf, K, g("view_length_m"))
     dirs_iso = rf.standard_normal((K, dim)).astype(np.float32)
     dirs_sem = (torch.from_numpy(rf.standard_normal((K, r)).astype(np.float32)) @ torch.from_numpy(basis)).numpy()
-    dirs = math.sqrt(1 - q) * dirs_iso / np.linalg.norm(dirs_iso, axis=1, keepdims=True) + \
-        math.sqrt(q) * dirs_sem / np.linalg.norm(dirs_sem, axis=1, keepdims=True)
+    qv = g("view_semantic_share")
+    dirs = math.sqrt(1 - qv) * dirs_iso / np.linalg.norm(dirs_iso, axis=1, keepdims=True) + \
+        math.sqrt(qv) * dirs_sem / np.linalg.norm(dirs_sem, axis=1, keepdims=True)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     om_c, ph_c = _fourier(rf, K, p.coverage_length_m)
     iso = torch.linalg.qr(torch.from_numpy(rf.standard_normal((dim, p.iso_rank)).astype(np.float32))).Q.T
@@ -210,10 +324,19 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
 
     tick(progress, 0.05, f"{method}: boundary mixing")
     W = mixing_weights(vox, g("bleed_sigma_m") * grow, g("bleed_mix"))
+    kappa = g("context_weight")
+    ctx = context_field(vox, p.context_sigma_m, p.context_grid_m) if kappa > 0 else None
+    t_bg = torch.from_numpy(g("background_weight") * _texts_unit(encoder, (p.background_text,))[p.background_text])
     s_obs = g("voxel_noise") * grow
     noise_scale = (s_obs * n_obs.astype(np.float32) ** (-g("noise_obs_exponent"))).astype(np.float32)
     noise_basis = noise_basis.contiguous()
     w_room, w_view = g("room_weight"), g("view_weight") * grow
+    # the drift of an object's features across views grows with its size (seen piecewise, in images of
+    # different content); objects of view_extent_m and more drift by the full view_weight
+    ext = g("view_extent_m")
+    obj_area = np.asarray(vox.comp.sum(axis=0)).ravel()
+    v_obj = np.minimum(1.0, np.sqrt(obj_area) / ext) if ext > 0 else np.ones(len(objs))
+    t_v = torch.from_numpy(v_obj.astype(np.float32))
     scale = g("norm_scale")
 
     out = np.empty((vox.n, dim), np.float16)
@@ -227,11 +350,15 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
         for s in range(0, vox.n, CHUNK):
             e = min(vox.n, s + CHUNK)
             sig = torch.from_numpy(np.asarray(W[s:e] @ e_obj, dtype=np.float32))
-            sig.add_(t_room[t_owner[s:e]], alpha=w_room)
-            denom = torch.linalg.vector_norm(sig, dim=1).square_().add_(w_view ** 2 + s_obs ** 2).sqrt_()
-            # view-dependent field and per-voxel noise in one GEMM: [V | n^-gamma z] @ [v dirs; s_obs basis]
-            z = torch.cat([_field(pos[s:e], om_v, ph_v), torch.randn((e - s, rn), generator=tg).mul_(t_ns[s:e, None])],
-                          dim=1)
+            if ctx is not None:
+                sig.mul_(1 - kappa).add_(torch.from_numpy(_context(ctx[0][s:e], ctx[1], vox.obj[s:e], e_obj)),
+                                         alpha=kappa)
+            sig.add_(t_room[t_owner[s:e]], alpha=w_room).add_(t_bg)
+            vi = t_v[t_owner[s:e]]
+            denom = torch.linalg.vector_norm(sig, dim=1).square_().add_(vi.square() * w_view ** 2 + s_obs ** 2).sqrt_()
+            # view-dependent field and per-voxel noise in one GEMM: [v_o V | n^-gamma z] @ [v dirs; s_obs basis]
+            z = torch.cat([_field(pos[s:e], om_v, ph_v).mul_(vi[:, None]),
+                           torch.randn((e - s, rn), generator=tg).mul_(t_ns[s:e, None])], dim=1)
             sig.addmm_(z, mix_basis)
             sig.mul_((t_gain[s:e] / denom)[:, None])
             out[s:e] = sig.half().numpy()

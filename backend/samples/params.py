@@ -29,11 +29,14 @@ def _pm(vl: float, os_: float) -> dict[str, float]:
 class SimParams:
     """Parameters of the simulated houses and of the two simulated mapping methods.
 
-    ``vlmaps-sim`` imitates image-based fusion (VLMaps with LSeg): per-pixel features back-projected
-    and averaged per voxel, so object boundaries bleed into their neighbours, every voxel carries some
-    room context and view-dependent bias, and the noise of a voxel falls with the number of pixels
-    that observed it. ``openscene-sim`` imitates 3D-aware fusion (OpenScene): sharper boundaries and
-    less noise at its native 0.02 m, degrading as the cell size moves away from it.
+    ``vlmaps-sim`` imitates image-based fusion (VLMaps with LSeg): per-pixel features of a classifier
+    over label names (with a catch-all "other") back-projected and averaged per voxel, so object
+    boundaries bleed into their neighbours, every voxel takes on some of its surroundings, its room and a
+    view-dependent drift that grows with the object's size, look-alikes are confused, and the noise of a
+    voxel falls with the number of pixels that observed it. ``openscene-sim`` imitates 3D-aware fusion
+    (OpenScene): features that keep an object's kind rather than its colour, sharper boundaries and less
+    noise at its native 0.02 m, degrading as the cell size moves away from it. sample_maps/README.md says
+    which finding of the paper each parameter is there for.
     """
 
     # ---------------------------------------------------------------- house layout
@@ -95,39 +98,82 @@ class SimParams:
     bleed_sigma_m: dict[str, float] = _doc(
         "boundary mixing: each object's surface area is blurred with a Gaussian of this standard deviation "
         "(metres); a voxel's object term is the area-weighted mean caption embedding of what the blur "
-        "reaches", _pm(0.05, 0.012), "method")
+        "reaches", _pm(0.08, 0.012), "method")
     bleed_mix: dict[str, float] = _doc(
         "weight of the blurred (bled) object mixture against the voxel's own surface mixture",
         _pm(0.6, 0.4), "method")
     room_weight: dict[str, float] = _doc(
         "weight of the room-context term, the embedding of the room phrase (\"a kitchen\")",
-        _pm(0.3, 0.12), "method")
+        _pm(0.3, 0.06), "method")
     view_weight: dict[str, float] = _doc(
         "weight of the low-frequency view-dependent noise: random Fourier features of the voxel position "
-        "times random directions, smooth in space", _pm(0.45, 0.2), "method")
+        "times random directions, smooth in space", _pm(1.4, 0.08), "method")
     view_length_m: dict[str, float] = _doc(
         "length scale of the view-dependent noise (the random frequencies have standard deviation 1/length)",
         _pm(0.8, 1.2), "method")
+    view_extent_m: dict[str, float] = _doc(
+        "the view-dependent drift of an object grows with its size: an object whose visible surface is A m2 "
+        "drifts by view_weight x min(1, sqrt(A) / view_extent_m) (image-based features: a small object is seen "
+        "whole and alike in every image, a floor or a wall piecewise in images of different content); 0: every "
+        "object drifts by view_weight", _pm(4, 0), "method")
+    view_semantic_share: dict[str, float] = _doc(
+        "share of the view-dependent drift that lies in the span of the caption vocabulary; the rest is "
+        "appearance (lighting, viewpoint, blur) outside it, which spreads the embeddings but changes little "
+        "what a text query returns", _pm(0.1, 0.6), "method")
     view_terms: int = _doc("number of random Fourier terms of the view-dependent noise and of the coverage "
                            "field", 24, "method")
     voxel_noise: dict[str, float] = _doc(
         "standard deviation (relative to a unit caption embedding) of one observation's noise",
-        _pm(1.6, 0.5), "method")
+        _pm(2, 0.15), "method")
     noise_obs_exponent: dict[str, float] = _doc(
         "a voxel's noise is voxel_noise / n_obs^exponent: 0.5 when the noise of independent views averages "
         "out (image fusion), 0 when it comes from one network prediction per point (3D-aware fusion)",
         _pm(0.5, 0.0), "method")
     semantic_share: dict[str, float] = _doc(
         "share of the noise variance that lies in the span of the caption vocabulary (semantic confusion, "
-        "e.g. a chair that looks a bit like a stool); the rest is isotropic", _pm(0.6, 0.6), "method")
+        "e.g. a chair that looks a bit like a stool); the rest is isotropic", _pm(0.4, 0.6), "method")
     semantic_rank: int = _doc("rank of the caption-vocabulary subspace used for semantic noise", 32, "method")
     iso_rank: int = _doc("dimension of the random orthonormal subspace the isotropic noise is drawn in", 64,
                          "method")
+    prototype_weight: dict[str, float] = _doc(
+        "share of an object's embedding that is the prototype of its kind (the mean embedding of every style "
+        "of its group) instead of its own caption: a 3D network distilled over many scenes learns what a "
+        "kind of object looks like in shape and loses much of its colour and material; image features keep "
+        "them", _pm(0, 0.4), "method")
+    confusion: dict[str, float] = _doc(
+        "whole-object confusion: each object's embedding is mixed with that of the most similar caption of "
+        "another category (an armchair partly taken for a sofa) with a share drawn uniformly in "
+        "[0, confusion] per object; a 2D segmenter sees an object in isolation from a few views and confuses "
+        "look-alikes, a 3D network sees its shape", _pm(0.3, 0.1), "method")
+    name_weight: dict[str, float] = _doc(
+        "share of an object's embedding that is the embedding of its category name in a closed training "
+        "vocabulary (the style group: \"coffee table\", \"wardrobe\", \"tiled floor\") instead of its caption: "
+        "LSeg is trained as a classifier whose weights are the text embeddings of its label names, so its "
+        "pixel features gather around those names; OpenSeg, OpenScene's teacher, learns from captions",
+        _pm(0.75, 0), "method")
+    context_weight: dict[str, float] = _doc(
+        "share of a voxel's object term taken from its surroundings: the area-weighted mean caption embedding "
+        "of everything within about context_sigma_m (image-based features see the whole image around a pixel, "
+        "so a floor, wall or table top takes on the look of what stands on or near it, differently in every "
+        "room; a 3D network sees geometry and separates objects)", _pm(0.2, 0.05), "method")
+    context_sigma_m: float = _doc(
+        "standard deviation (metres) of the Gaussian that gathers the surroundings of the context term",
+        0.4, "method")
+    context_grid_m: float = _doc(
+        "cell of the coarse grid the context term is gathered on (trilinear splat and read-back; fixed in "
+        "metres, so a house looks alike at every cell size)", 0.2, "method")
+    background_weight: dict[str, float] = _doc(
+        "weight of the catch-all direction, the embedding of background_text, in every observation: LSeg's "
+        "label sets begin with the catch-all class \"other\", so its pixel features of anything lean towards "
+        "that text and a query must be specific to beat it; OpenSeg (OpenScene's teacher) has no such class",
+        _pm(0.81, 0.3), "method")
+    background_text: str = _doc("text of the catch-all direction of background_weight", "other", "method")
     native_cell_m: dict[str, float] = _doc(
         "cell size at which the method is at its best", _pm(0.05, 0.02), "method")
     scale_sensitivity: dict[str, float] = _doc(
         "scale sensitivity: deg = scale_sensitivity x |log10(cell / native_cell_m)|^scale_exponent; "
-        "bleed_sigma_m, view_weight and voxel_noise are multiplied by (1 + deg)", _pm(0.0, 2.0), "method")
+        "bleed_sigma_m, view_weight, voxel_noise and confusion are multiplied by (1 + deg) (a 3D network "
+        "trained at one voxel size sees unfamiliar geometry at another: noisier, more confused)", _pm(0, 2.5), "method")
     scale_exponent: float = _doc(
         "exponent of the scale sensitivity (2: mild near the native cell size, strong a decade away)", 2.0, "method")
     coverage_length_m: float = _doc("length scale of the coverage field", 1.5, "method")
