@@ -45,21 +45,24 @@ CAPTIONS = {
                     "Below 1: the label is tighter than the map average (methods.md §4).",
     "w2_histograms": "Squared 2-Wasserstein distance between the Gaussians of (map, label) sets from different maps; "
                      "matching = same label. Dashed lines: medians (methods.md §5).",
-    "w2_labels": "Per label: W2 of its matching and non-matching pairs; sorted by the Kruskal-Wallis H between the "
-                 "two groups; whiskers 1.5 IQR, outliers hidden; triangles mark the most / least frequent labels.",
+    "w2_labels": "Per label: W2 of its matching (orange) and non-matching (blue) pairs, most separable first in the "
+                 "run's order (Kruskal-Wallis H between the two groups, worse-than-chance labels last and crossed); "
+                 "whiskers 1.5 IQR, outliers hidden; a group of fewer than 5 pairs shows each pair as a point; "
+                 "triangles mark the most / least frequent labels.",
     "f1_vs_cell_size": "Macro F1 of each method at each cell size. Filled markers: maps built at that size (given "
                        "to the run; source = built in resolution.csv); open markers: maps re-voxelised from a finer "
                        "one (weighted mean features, majority labels; source = revoxelised, or mixed; methods.md §6).",
-    "map_size_vs_cell_size": "Map size = N voxels x D x bits per value, mean over the maps of a method.",
+    "map_size_vs_cell_size": "Map size = N voxels x D x bits per value, in gigabits (Gbit), mean over the maps of a "
+                             "method; lines that coincide are drawn one over the other and the legend says so.",
 }
 
 CSS = """
 body{font-family:Helvetica,Arial,sans-serif;margin:0;color:#111;background:#fafafa}
 header{background:#1f2937;color:#fff;padding:14px 24px}
 header h1{margin:0;font-size:20px} header p{margin:4px 0 0;font-size:13px;color:#d1d5db}
-.sim{background:#fef3c7;border:1px solid #f59e0b;color:#78350f;padding:8px 14px;margin:12px 24px;border-radius:4px;
+.sim{background:#f3f4f6;border:2px solid #374151;color:#111;padding:8px 14px;margin:12px 24px;border-radius:4px;
      font-weight:bold}
-.simtag{color:#b45309;font-size:12px;font-weight:bold;margin-left:8px}
+.simtag{color:#374151;font-size:12px;font-weight:bold;margin-left:8px}
 main{padding:0 24px 40px}
 section{background:#fff;border:1px solid #e5e7eb;border-radius:6px;margin:16px 0;padding:12px 16px}
 h2{font-size:16px;margin:4px 0 8px} .cap{font-size:12px;color:#4b5563;margin:4px 0 8px}

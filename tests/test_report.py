@@ -152,3 +152,26 @@ def test_not_simulated_has_no_notes():
     page = report_html(s, {"table1": F.table_one(s["queryability_summary"])}, simulated=False)
     assert "class='sim'" not in page and "[simulated maps]" not in page
     assert "<title>LSM Inspector report</title>" in page
+
+
+def test_resolution_figures_units_methods_and_coinciding_lines():
+    """Map size in Gbit; methods neither orange nor blue (match / non-match), each its own marker
+    and line style; two methods with the same sizes stay visible and the legend says they coincide;
+    the F1 axis starts at 0; the Table I image has room for every row."""
+    rows = [{"method": m, "encoder": "minilm", "cell_size": c, "mode": "segmentation", "n_maps": 2, "n_voxels": 1000,
+             "map_gb": 0.2 / c, "f1": 0.3 + 0.1 * k + c, "source": "built"}
+            for k, m in enumerate(("openscene-sim", "vlmaps-sim")) for c in (0.1, 0.2)]
+    size = F.map_size_vs_cell_size(rows)
+    assert size.layout.yaxis.title.text == "mean map size (Gbit)" and size.layout.yaxis.type == "log"
+    a, b = size.data
+    assert a.name == "openscene-sim (minilm)" and b.name == "vlmaps-sim (minilm), coincides with openscene-sim"
+    assert a.line.color != b.line.color and a.line.dash != b.line.dash and a.marker.symbol != b.marker.symbol
+    assert a.line.width > b.line.width  # the first drawn wider underneath
+    assert not {a.line.color, b.line.color} & {F.MATCH, F.NON_MATCH}
+    f1 = F.f1_vs_cell_size(rows)
+    assert tuple(f1.layout.yaxis.range) == (0, 1.02) and "coincides" not in f1.data[1].name
+    summary = [{"method": f"m{i}", "encoder": "e", "mode": "segmentation", "n_rows": 1, "n_maps": 1}
+               for i in range(12)]
+    t = F.table_one(summary, simulated=True)
+    m = t.layout.margin
+    assert t.layout.height - m.t - m.b >= 60 + 26 * len(summary)  # header + every row
