@@ -3,6 +3,10 @@
 The palette is ``app.viewer.colours`` (one home for the viewer, the PLY export, the figures and
 the page). A requested colouring that cannot be shown falls back and says so: without a query,
 the voxels' RGB; confusion colours without a ground truth, match / no match.
+
+``rgb_tint``: the voxels that are not the point of a colouring (non-matches in match colours,
+TN in confusion colours) are scaled by their RGB brightness, so the rooms' textures show
+through the flat blue / grey (maps without RGB are left as they are).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ class Colouring:
     colour_by: str = "match"
     score_range: str = "query"  # query: 1st-99th percentile of the shown scores; fixed: fixed_range
     fixed_range: tuple[float, float] = (0.0, 0.6)
+    rgb_tint: bool = False  # non-matches / TN scaled by the voxel's RGB brightness
 
     def with_request(self, colour_by: str, *, score_range: str | None = None,
                      fixed_range: Sequence[float] | None = None) -> "Colouring":
@@ -57,6 +62,16 @@ class SlotInput:
     truth: Any = None  # backend.query.Truth
     metrics: dict | None = None
     cosine: Callable[[], np.ndarray] | None = None  # threshold-mode scores, computed on demand
+
+
+def tint_by_rgb(col: np.ndarray, m: LatentMap, rows: np.ndarray) -> np.ndarray:
+    """``col`` with the voxels ``rows`` (bool (N,)) scaled by their RGB brightness (0.45-1.2x)."""
+    if m.rgb is None or not rows.any():
+        return col
+    lum = (np.asarray(m.rgb, np.float32)[rows] @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
+    out = col.copy()
+    out[rows] = np.clip(col[rows] * (0.45 + 0.75 * lum)[:, None], 0, 255).astype(np.uint8)
+    return out
 
 
 def base_colours(m: LatentMap) -> np.ndarray:
@@ -93,6 +108,8 @@ def colour_slots(slots: Sequence[SlotInput], c: Colouring) -> tuple[list[np.ndar
         m = s.m
         if mode == "match":
             col = pal.colour_match(s.mask)
+            if c.rgb_tint:
+                col = tint_by_rgb(col, m, ~np.asarray(s.mask, bool))
             n = int(s.mask.sum())
             counts["match"] = counts.get("match", 0) + n
             counts["no match"] = counts.get("no match", 0) + m.n - n
@@ -102,6 +119,9 @@ def colour_slots(slots: Sequence[SlotInput], c: Colouring) -> tuple[list[np.ndar
             col = pal.colour_labels(m.labels, m.label_set.colors_rgb(), m.n)
         elif mode == "confusion" and s.truth is not None:
             col = pal.colour_confusion(s.mask, s.truth.truth, s.truth.evaluated)
+            if c.rgb_tint:
+                col = tint_by_rgb(col, m, np.asarray(s.truth.evaluated, bool) & ~np.asarray(s.mask, bool)
+                                  & ~np.asarray(s.truth.truth, bool))
             for key in ("tp", "fp", "fn", "tn"):
                 counts[key.upper()] = counts.get(key.upper(), 0) + int((s.metrics or {}).get(key) or 0)
             counts["not evaluated"] = counts.get("not evaluated", 0) + int((~s.truth.evaluated).sum())

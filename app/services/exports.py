@@ -2,6 +2,13 @@
 
 :func:`build` makes the bytes; the server sends them as a download or writes them into the
 export folder (:func:`save`, atomically, under a checked name).
+
+The PNG is drawn on the server, without a browser (:func:`render_view`): the shown voxels'
+visible cube faces in the colours the viewer draws (shaded as it shades them), seen through the
+session's camera (the perspective its browser reported, else the oblique preset), rasterised by
+the headless renderer of `lsm figure` (app/render: a numpy z-buffer, plus its eye-dome edge
+darkening). So it works with no tab connected, at 1x/2x/4x of the view's size, with a
+transparent background, and for both maps in compare mode (one picture, as the view shows them).
 """
 
 from __future__ import annotations
@@ -12,7 +19,6 @@ import json
 import re
 import tempfile
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -73,16 +79,18 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def compose_png(rgba: np.ndarray, legend: dict | None, title: str, subtitle: str = "") -> bytes:
-    """The viewer's render on white with a title bar and the legend (swatches or colour bar)."""
+def compose_png(rgba: np.ndarray, legend: dict | None, title: str, subtitle: str = "", *, scale: int = 1,
+                transparent: bool = False) -> bytes:
+    """The view's picture with a title bar and the legend (swatches or colour bar), text sized for
+    the picture at 1x and scaled with it; ``transparent`` keeps the picture's alpha (else on white)."""
     from PIL import Image, ImageDraw
 
     img = Image.fromarray(np.ascontiguousarray(rgba, np.uint8), "RGBA")
-    base = Image.new("RGBA", img.size, (255, 255, 255, 255))
+    base = Image.new("RGBA", img.size, (255, 255, 255, 0 if transparent else 255))
     base.alpha_composite(img)
     w, h = base.size
     draw = ImageDraw.Draw(base)
-    fs = max(12, min(22, w // 60))
+    fs = max(12, min(22, w // scale // 60)) * scale
     f, fb = _font(fs), _font(int(fs * 1.15))
     pad = fs // 2
     draw.rectangle([0, 0, w, int(fs * 2.1) + (fs + 4 if subtitle else 0)], fill=(255, 255, 255, 225))
@@ -121,7 +129,7 @@ def compose_png(rgba: np.ndarray, legend: dict | None, title: str, subtitle: str
             mx = f"{cbar['max']:.3f}"
             draw.text((x0 + pad + bw - draw.textlength(mx, font=f), y), mx, fill=(20, 20, 20, 255), font=f)
     out = io.BytesIO()
-    base.convert("RGB").save(out, format="PNG", optimize=False)
+    (base if transparent else base.convert("RGB")).save(out, format="PNG", optimize=False)
     return out.getvalue()
 
 
@@ -141,13 +149,116 @@ def titles(session: Session) -> tuple[str, str]:
     return title, f"query '{q['text']}' - {q['mode']} mode, templates {q['templates']} - " + " | ".join(parts)
 
 
-def build(session: Session, kind: str, *, render: Callable[[], np.ndarray] | None = None) -> bytes:
-    """The bytes of export ``kind`` of ``session``; ``render()`` gives its 3D view (png only)."""
+SCALES = (1, 2, 4)
+MAX_SIDE = 8192  # pixels of a PNG side
+
+
+DEPTH = 1e-4  # depth's share of a face's size in the rasteriser's picture space (pixels)
+
+
+def _pose(session: Session, aspect: float):
+    """The camera of the picture: the session's (as its browser reported it), else the oblique preset."""
+    from app.viewer.geometry import camera_looking_at
+
+    pose = session.camera or session.scene.preset_pose("oblique", aspect=aspect)
+    fov = float(pose.get("fov") or np.deg2rad(75.0))
+    return camera_looking_at(pose["position"], pose["look_at"], pose.get("up") or (0.0, 0.0, 1.0), fov=fov,
+                             aspect=aspect)
+
+
+def _picture_space(corners: np.ndarray, pose, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """Face corners (F, 4, 3) world -> (F, 4, 3) picture space of the rasteriser (x right and y up
+    in pixels, depth times ``DEPTH``) under the perspective camera ``pose``; and which faces are in
+    front of the camera. Straight edges stay straight under a perspective, so a face stays a quad."""
+    from viser import transforms as vtf
+
+    R = vtf.SO3(np.asarray(pose.wxyz, np.float64)).normalize().as_matrix()  # world_from_camera (OpenCV)
+    p = (corners - np.asarray(pose.position)) @ R
+    z = p[..., 2]
+    front = (z > 1e-3).all(axis=1)
+    zz = np.where(z > 1e-3, z, 1e-3)
+    ty = np.tan(pose.fov / 2.0)
+    tx = ty * W / H
+    x = (0.5 + 0.5 * (p[..., 0] / zz) / tx) * W
+    y_down = (0.5 + 0.5 * (p[..., 1] / zz) / ty) * H
+    return np.stack([x, H - y_down, z * DEPTH], axis=-1), front
+
+
+def render_view(session: Session, *, width: int = 1200, height: int = 800, scale: int = 1,
+                transparent: bool = False) -> np.ndarray:
+    """(height * scale, width * scale, 4) uint8 RGBA picture of what ``session`` shows (module docstring):
+    its camera (position, look-at, vertical field of view) with the picture's aspect, so the
+    picture is the view the browser shows, at any size.
+
+    The rasteriser samples every face at the density its first face needs, so faces are drawn in
+    groups of similar size on the picture (near faces are larger in a perspective), the nearest
+    sample of any group winning. The background is the view's background colour (white by
+    default), or alpha 0 with ``transparent``. Raises LSMError (409) when nothing is shown.
+    """
+    from app.render.raster import Frame, rasterise_splat
+    from app.render.voxels import Camera, Faces, edge_darkening, visible_faces
+
+    if scale not in SCALES:
+        raise LSMError(f"scale must be one of {', '.join(map(str, SCALES))}", field="scale")
+    W, H = int(width) * scale, int(height) * scale
+    if not (16 <= W <= MAX_SIDE and 16 <= H <= MAX_SIDE):
+        raise LSMError(f"a picture of {W} x {H} pixels: each side must be 16 to {MAX_SIDE}", field="scale")
+    with session.lock:
+        pose = _pose(session, W / H)
+        parts = [(c.latent_map, c.rows, c.shown_positions(), c.shown_shaded_colors()) for c in session.scene.clouds]
+        bg = session.scene.background or (255, 255, 255)
+    parts = [p for p in parts if len(p[1])]
+    if not parts:
+        raise LSMError("nothing is shown in the 3D view", status=409)
+    ahead = Camera("view", np.asarray(pose.look_at) - np.asarray(pose.position), np.asarray(pose.up))
+    corners, colours = [], []
+    for m, rows, pos, col in parts:
+        f = visible_faces(m.indices[rows], pos, m.cell_size, ahead)
+        corners.append(f.corners)
+        colours.append(col[f.rows].astype(np.float64) / 255.0)
+    pic, front = _picture_space(np.concatenate(corners), pose, W, H)
+    colour = np.concatenate(colours)[front]
+    pic = pic[front]
+    frame = Frame(np.eye(3), np.zeros(3), 1.0, W, H)
+    rgb = np.ones((H, W, 3))
+    depth = np.full((H, W), np.inf)
+    if len(pic):
+        xy = pic[..., :2]
+        size = np.maximum(np.linalg.norm(xy[:, 1] - xy[:, 0], axis=1), np.linalg.norm(xy[:, 3] - xy[:, 0], axis=1))
+        group = np.floor(np.log(np.maximum(size, 0.25)) / np.log(1.4)).astype(np.int64)
+        inside = ((xy[..., 0] > -size[:, None]) & (xy[..., 0] < W + size[:, None]) & (xy[..., 1] > -size[:, None])
+                  & (xy[..., 1] < H + size[:, None])).any(axis=1)
+        for g in np.unique(group[inside]):
+            sel = np.flatnonzero(inside & (group == g))
+            first = sel[np.argmax(size[sel])]  # the largest face first, its longest edge first
+            sel = np.concatenate([[first], sel[sel != first]])
+            c = pic[sel].copy()
+            if np.linalg.norm(c[0, 3, :2] - c[0, 0, :2]) > np.linalg.norm(c[0, 1, :2] - c[0, 0, :2]):
+                c[0] = c[0, [3, 0, 1, 2]]
+            shaded, d = rasterise_splat(Faces(c, np.arange(len(sel)), np.ones(len(sel))), colour[sel], frame)
+            nearer = d < depth
+            rgb[nearer], depth[nearer] = shaded[nearer], d[nearer]
+    depth = np.where(np.isfinite(depth), depth / DEPTH, np.inf)
+    dark = edge_darkening(depth, scale=min(p[0].cell_size for p in parts))
+    empty = ~np.isfinite(depth)
+    out = np.empty((H, W, 4), np.uint8)
+    out[..., :3] = np.where(empty[..., None], np.asarray(bg, float) / 255.0,
+                            np.clip(rgb * dark[..., None], 0, 1)) * 255.0 + 0.5
+    out[..., 3] = np.where(empty & transparent, 0, 255)
+    return out
+
+
+def build(session: Session, kind: str, *, width: int | None = None, height: int | None = None, scale: int = 1,
+          transparent: bool = False) -> bytes:
+    """The bytes of export ``kind`` of ``session``; the PNG at ``width`` x ``height`` (default: the
+    size its browser reported, else 1200 x 800) times ``scale``, optionally transparent."""
     if kind == "png":
-        if render is None:
-            raise LSMError("no viewer is running", status=409)
+        cam = session.camera or {}
+        w = int(width or cam.get("width") or 1200)
+        h = int(height or cam.get("height") or 800)
         title, sub = titles(session)
-        return compose_png(render(), session.legend, title, sub)
+        return compose_png(render_view(session, width=w, height=h, scale=scale, transparent=transparent),
+                           session.legend, title, sub, scale=scale, transparent=transparent)
     if kind == "ply":
         from backend.io.export import export_points
 

@@ -291,6 +291,32 @@ class Session:
             self._publish("query", out)
             return legend
 
+    def set_style(self, *, point_scale: float | None = None, shaded: bool | None = None,
+                  background: str | None = "keep", rgb_tint: bool | None = None) -> dict:
+        """The 3D view's look: point size (x cell size, 0.2-4), shading, background (``#rrggbb``,
+        None for the default) and RGB-tinted non-matches (a recolour). Returns :meth:`style`."""
+        if point_scale is not None and not (math.isfinite(point_scale) and 0.2 <= point_scale <= 4.0):
+            raise LSMError("point size must be 0.2 to 4 (times the cell size)", field="point_scale")
+        bg: Any = "keep"
+        if background != "keep":
+            if background is None or background == "":
+                bg = None
+            elif isinstance(background, str) and re.fullmatch(r"#[0-9A-Fa-f]{6}", background):
+                bg = tuple(int(background[i:i + 2], 16) for i in (1, 3, 5))
+            else:
+                raise LSMError(f"background must be a colour #rrggbb, got {background!r}", field="background")
+        with self.lock:
+            self.scene.set_style(point_scale=point_scale, shaded=shaded, background=bg)
+            if rgb_tint is not None and bool(rgb_tint) != self.colouring.rgb_tint:
+                self.colouring = dataclasses.replace(self.colouring, rgb_tint=bool(rgb_tint))
+                self._recolour()
+            return self.style()
+
+    def style(self) -> dict:
+        """{point_scale, shaded, background, rgb_tint, legend} of this session's 3D view."""
+        with self.lock:
+            return {**self.scene.style(), "rgb_tint": self.colouring.rgb_tint, "legend": self.legend}
+
     def _recolour(self) -> dict:
         """Compute and send the colours of every shown map; returns the legend the page draws."""
         inputs = []

@@ -4,7 +4,7 @@ Pure helpers find voxels from the viewer's pointer events: :func:`ray_pick` (a c
 nearest voxel cube along it) and :func:`rect_select` (a screen rectangle under a camera -> the
 voxels whose centres project inside it). :class:`GeometryCache` holds what every scene showing a
 map shares, once per loaded map: its voxel centres as float32, its bounds, the height under its
-ceiling and the rows below a height cut.
+ceiling, the rows below a height cut and each voxel's light (:func:`voxel_shade`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from viser import transforms as vtf
 from backend.latent_map import LatentMap
 
 __all__ = ["CameraPose", "GeometryCache", "MapGeometry", "box_segments", "camera_looking_at", "project",
-           "ray_pick", "rect_select"]
+           "ray_pick", "rect_select", "voxel_shade"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,6 +143,8 @@ class MapGeometry:
     lo: np.ndarray  # (3,) min corner of the centres
     hi: np.ndarray  # (3,) max corner
     ceiling_z: float | None  # height just below the ceiling (GT labels), map coordinates
+    indices: np.ndarray | None = None  # (N, 3) integer grid cells (for the shading)
+    _shade: np.ndarray | None = None
     _below: OrderedDict = field(default_factory=OrderedDict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -167,6 +169,73 @@ class MapGeometry:
             while len(self._below) > 4:
                 self._below.popitem(last=False)
         return hit
+
+
+    @property
+    def shade(self) -> np.ndarray:
+        """(N,) float32 light factor of every voxel (:func:`voxel_shade`), computed once per map."""
+        if self._shade is None:
+            sh = voxel_shade(self.indices, self.points) if self.indices is not None \
+                else np.ones(len(self.points), np.float32)
+            with self._lock:
+                if self._shade is None:
+                    self._shade = sh
+        return self._shade
+
+
+# the viewer's fixed light: from the front left, above (world, z up); the least light a side gets
+LIGHT = np.array([-0.45, -0.6, 0.66]) / np.linalg.norm([-0.45, -0.6, 0.66])
+AMBIENT = 0.5
+SIDE_MAX = 0.9  # a side is always darker than a top
+RIM = 0.78  # a top at a drop (an empty cell beside it): the outline of walls and furniture
+_FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.int64)
+
+
+def voxel_shade(indices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,) float32 in (0, 1]: how lit each voxel is, from the occupancy of its grid neighbours.
+
+    Tops keep their colour exactly (a voxel whose cell above is empty: floors, seats, table tops),
+    so what the view shows most is the legend's colour; a top at a drop (an empty cell beside it)
+    is darker (``RIM``: the outlines of walls and furniture, seen from above too), and so is a top
+    with occupied cells a little above it (under a table, a shelf). Other voxels are sides: a
+    Lambert term of the sum of their exposed faces' normals under one fixed light, at most
+    ``SIDE_MAX``. The viewer multiplies the colours of every colouring by it, so a house reads as
+    a house in flat match colours too; the colours a scene keeps (and its PLY export) are unshaded.
+    """
+    idx = np.asarray(indices, np.int64)
+    n = len(idx)
+    if n == 0:
+        return np.ones(0, np.float32)
+    lo = idx.min(axis=0) - 1
+    shape = idx.max(axis=0) - lo + 2
+
+    def key(a: np.ndarray) -> np.ndarray:
+        loc = a - lo
+        return (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]
+
+    keys = np.sort(key(idx))
+
+    def occupied(a: np.ndarray) -> np.ndarray:
+        q = key(a)
+        pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        return keys[pos] == q
+
+    normal = np.zeros((n, 3))
+    side_open = np.zeros(n, bool)
+    top_open = ~occupied(idx + [0, 0, 1])
+    for f in _FACES:
+        open_face = top_open if f[2] == 1 else ~occupied(idx + f)
+        normal += open_face[:, None] * f
+        if f[2] == 0:
+            side_open |= open_face
+    length = np.linalg.norm(normal, axis=1)
+    normal = normal / np.maximum(length, 1e-9)[:, None]
+    side = np.minimum(AMBIENT + (1 - AMBIENT) * np.clip(normal @ LIGHT, 0.0, 1.0), SIDE_MAX)
+    above = np.zeros(n)
+    for dz in (2, 3, 4):  # an open top with occupied cells a little above it
+        above += occupied(idx + [0, 0, dz])
+    top = np.where(side_open, RIM, 1.0) * (1.0 - 0.12 * above)
+    return np.clip(np.where(top_open, top, side), 0.2, 1.0).astype(np.float32)
 
 
 def _ceiling_z(m: LatentMap, points: np.ndarray) -> float | None:
@@ -195,6 +264,6 @@ class GeometryCache:
             return g
         pts = np.ascontiguousarray(m.positions, dtype=np.float32)
         g = MapGeometry(pts, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64),
-                        _ceiling_z(m, pts))
+                        _ceiling_z(m, pts), np.asarray(m.indices))
         with self._lock:
             return self._by_map.setdefault(m, g)

@@ -17,6 +17,14 @@ loads it at ``/viewer/s/<session>/``, proxies the socket to ``/s/<session>`` her
 
 Two maps are compared side by side in the same scene: the second cloud is translated along +x
 next to the first (a node position, not a copy of its points), so one camera shows both.
+
+The look (:meth:`Scene.set_style`): voxels are shaded by default (each colour times the voxel's
+light from its neighbours' occupancy, :func:`~app.viewer.geometry.voxel_shade`: the colours a
+scene keeps, and the PLY export, stay unshaded), a point-size factor and a background colour.
+Measured on a 135k-voxel sample map in headless Chromium (software WebGL, machine loaded):
+shaded points draw as fast as flat ones (the same one point cloud, only its colours differ),
+while lit instanced cubes (``add_batched_meshes_simple``, 12 triangles a voxel) took far longer
+to the first picture; docs/dashboard.md has the figures.
 """
 
 from __future__ import annotations
@@ -158,7 +166,16 @@ class MapCloud:
         self._scene.set_colors(self.slot, value)
 
     def _shown_colors(self) -> np.ndarray:
-        return self._colors if self._rows is None else self._colors[self._rows]
+        """The colours the clients draw: the shown voxels', times their light when the scene is shaded."""
+        col = self._colors if self._rows is None else self._colors[self._rows]
+        if not self._scene.shaded:
+            return col
+        shade = self._geom.shade if self._rows is None else self._geom.shade[self._rows]
+        return (col * shade[:, None]).astype(np.uint8)
+
+    def shown_shaded_colors(self) -> np.ndarray:
+        """(len(rows), 3) uint8: what the viewer draws for the shown voxels (for still pictures)."""
+        return self._shown_colors()
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -196,6 +213,8 @@ class Scene:
         self._camera: dict | None = None  # {"pose": {...}} or {"preset": name}
         self._handles: dict[int, tuple[Any, dict[str, Any]]] = {}  # client id -> (client, node name -> handle)
         self._sent: dict[int, dict[str, _Overlay]] = {}  # client id -> overlay node name -> the overlay it shows
+        self._shaded = True
+        self._background: tuple[int, int, int] | None = None  # None: viser's own (white)
         self._closed = False
 
     # -------------------------------------------------------------- content
@@ -291,6 +310,63 @@ class Scene:
                 h = handles.get(f"/maps/m{slot}")
                 if h is not None:
                     h.colors = shown if len(shown) else shown[:1]
+
+    # -------------------------------------------------------------- look
+    @property
+    def shaded(self) -> bool:
+        return self._shaded
+
+    @property
+    def point_scale(self) -> float:
+        return self._point_scale
+
+    @property
+    def background(self) -> tuple[int, int, int] | None:
+        return self._background
+
+    def set_style(self, *, point_scale: float | None = None, shaded: bool | None = None,
+                  background: Sequence[int] | None | Literal["keep"] = "keep") -> dict:
+        """Change the look for every client: point size (times the cell size), shading, background.
+
+        Only what changed is sent: a point size or a recolour to the existing cloud handles (no
+        points are sent again), a background as a one-pixel image. Returns :meth:`style`.
+        """
+        with self._lock:
+            resize = point_scale is not None and float(point_scale) != self._point_scale
+            recolour = shaded is not None and bool(shaded) != self._shaded
+            if point_scale is not None:
+                self._point_scale = float(point_scale)
+            if shaded is not None:
+                self._shaded = bool(shaded)
+            repaint = background != "keep" and background != self._background
+            if repaint:
+                self._background = None if background is None else tuple(int(v) for v in background)
+            for client, handles in list(self._handles.values()):
+                try:
+                    for c in self._clouds:
+                        h = handles.get(f"/maps/m{c.slot}")
+                        if h is None:
+                            continue
+                        if resize:
+                            h.point_size = c.latent_map.cell_size * self._point_scale
+                        if recolour:
+                            shown = c._shown_colors()
+                            h.colors = shown if len(shown) else shown[:1]
+                    if repaint:
+                        self._paint_background(client)
+                    client.flush()
+                except Exception as e:  # noqa: BLE001 - a client that went away must not break the others
+                    log.warning("viewer client %s: could not restyle (%s)", client.client_id, e)
+            return self.style()
+
+    def style(self) -> dict:
+        bg = self._background
+        return {"point_scale": self._point_scale, "shaded": self._shaded,
+                "background": None if bg is None else "#%02x%02x%02x" % bg}
+
+    def _paint_background(self, client: Any) -> None:
+        bg = self._background
+        client.scene.set_background_image(None if bg is None else np.full((2, 2, 3), bg, np.uint8), format="png")
 
     def flush(self) -> None:
         for client in self._clients():
@@ -528,6 +604,8 @@ class Scene:
         if "clouds" in parts:
             for c in self._clouds:
                 want[f"/maps/m{c.slot}"] = (lambda c=c: self._add_cloud(client, c))
+            if self._background is not None and client.client_id not in self._handles:
+                self._paint_background(client)  # a client that joins: the scene's background
         if "labels" in parts:
             for name, spec in self._labels.items():
                 want[name] = (lambda name=name, spec=spec: client.scene.add_label(

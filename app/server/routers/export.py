@@ -19,12 +19,10 @@ from ..deps import ServicesDep, SessionDep, ShownDep
 router = APIRouter(prefix="/api/export", tags=["export"])
 
 
-def _build(services, session, shown, kind: str, width=None, height=None) -> bytes:
-    render = None
-    if kind == "png":
-        def render():  # the tab's own browser renders what it shows (the presenter's scene when following)
-            return services.render(session, width=width, height=height)
-    return exports.build(shown, kind, render=render)
+def _build(shown, kind: str, width=None, height=None, scale: int = 1, transparent: bool = False) -> bytes:
+    """The export of what the tab shows (the presenter's scene when following); the PNG is drawn
+    on the server (app/services/exports.render_view), no browser needed."""
+    return exports.build(shown, kind, width=width, height=height, scale=scale, transparent=transparent)
 
 
 def _download(data: bytes, kind: str, stem: str) -> Response:
@@ -32,29 +30,31 @@ def _download(data: bytes, kind: str, stem: str) -> Response:
                     headers={"Content-Disposition": f'attachment; filename="{stem}.{kind}"'})
 
 
-@router.get("/view.png", summary="PNG of the tab's 3D view (its browser's render of its camera) with a legend",
+@router.get("/view.png", summary="PNG of the tab's 3D view (drawn on the server along its camera) with a legend",
             response_class=Response, responses={200: {"content": {"image/png": {}}}})
-def view_png(session: SessionDep, shown: ShownDep, services: ServicesDep,
-             width: int | None = Query(None, ge=64, le=4096), height: int | None = Query(None, ge=64, le=4096),
+def view_png(shown: ShownDep, width: int | None = Query(None, ge=64, le=4096),
+             height: int | None = Query(None, ge=64, le=4096),
+             scale: int = Query(1, ge=1, le=4, description="pixels per view pixel: 1, 2 or 4"),
+             transparent: bool = Query(False, description="alpha 0 where no voxel is drawn"),
              name: str | None = None):
     stem = exports.export_stem(shown, name)
-    return _download(_build(services, session, shown, "png", width, height), "png", stem)
+    return _download(_build(shown, "png", width, height, scale, transparent), "png", stem)
 
 
 @router.get("/voxels.ply", summary="PLY point cloud of the voxel centres in their current colours",
             response_class=Response)
 def voxels_ply(session: SessionDep, shown: ShownDep, services: ServicesDep, name: str | None = None):
-    return _download(_build(services, session, shown, "ply"), "ply", exports.export_stem(shown, name))
+    return _download(_build(shown, "ply"), "ply", exports.export_stem(shown, name))
 
 
 @router.get("/metrics.csv", summary="The tab's query metrics, one row per shown map", response_class=Response)
 def metrics_csv(session: SessionDep, shown: ShownDep, services: ServicesDep, name: str | None = None):
-    return _download(_build(services, session, shown, "csv"), "csv", exports.export_stem(shown, name))
+    return _download(_build(shown, "csv"), "csv", exports.export_stem(shown, name))
 
 
 @router.get("/metrics.json", summary="The tab's query, its options and metrics", response_class=Response)
 def metrics_json(session: SessionDep, shown: ShownDep, services: ServicesDep, name: str | None = None):
-    return _download(_build(services, session, shown, "json"), "json", exports.export_stem(shown, name))
+    return _download(_build(shown, "json"), "json", exports.export_stem(shown, name))
 
 
 @router.post("", response_model=M.ExportResponse, summary="Write an export into the server's export folder")
@@ -64,6 +64,6 @@ def save(req: M.ExportRequest, session: SessionDep, shown: ShownDep, services: S
     if not req.overwrite and (services.export_dir / name).exists():  # never replace a file silently
         raise LSMError(f"{name} already exists in the export folder; choose another name or pass overwrite: true",
                        field="name", status=409)
-    data = _build(services, session, shown, req.kind, req.width, req.height)
+    data = _build(shown, req.kind, req.width, req.height)
     target = exports.save(services.export_dir, stem, req.kind, data)
     return {"kind": req.kind, "path": str(target), "bytes": len(data)}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
+from pydantic import BaseModel, ConfigDict, Field
 
 import app.server.models as M
 from ..deps import MutableDep, ShownDep
@@ -26,3 +27,24 @@ def set_cut(req: M.CutRequest, session: MutableDep):
 @router.get("/view/cut", response_model=M.CutState, summary="The current height cut")
 def get_cut(session: ShownDep):
     return session.cut_state()
+
+
+class StyleRequest(BaseModel):
+    """What to change of the 3D view's look; a field left out keeps its value."""
+
+    model_config = ConfigDict(extra="forbid")
+    point_scale: float | None = Field(None, description="point size, times the cell size (0.2-4)")
+    shaded: bool | None = Field(None, description="voxels lit by their neighbours' occupancy")
+    background: str | None = Field("keep", description="#rrggbb, or null for the default (white)")
+    rgb_tint: bool | None = Field(None, description="non-matches (and TN) scaled by their RGB brightness")
+
+
+@router.post("/view/style", summary="The 3D view's look: point size, shading, background, RGB-tinted non-matches")
+def set_style(req: StyleRequest, session: MutableDep) -> dict:
+    return session.set_style(point_scale=req.point_scale, shaded=req.shaded, background=req.background,
+                             rgb_tint=req.rgb_tint)
+
+
+@router.get("/view/style", summary="The 3D view's look")
+def get_style(session: ShownDep) -> dict:
+    return session.style()
