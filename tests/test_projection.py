@@ -183,9 +183,12 @@ def test_projection_api(dash, maps):
 def test_projector_panel_linked_to_the_3d_view(page, dash):
     t_start = time.time()
     submit_query(page, "sofa")
-    page.wait_for_function("document.querySelector('#projection-card').dataset.seq", timeout=30_000)
-    assert "PCA of all" in page.inner_text("#proj-desc") or "subsample" in page.inner_text("#proj-desc")
+    # off screen the panel asks for nothing; scrolled into view it loads and draws
+    time.sleep(1.0)
+    assert not page.get_attribute("#projection-card", "data-seq")
     page.locator("#projection-card").scroll_into_view_if_needed()
+    page.wait_for_function("document.querySelector('#projection-card').dataset.seq", timeout=30_000)
+    assert "PCA of all" in page.inner_text("#proj-desc")
     opts = page.eval_on_selector_all("#proj-method option", "els => els.map(e => [e.value, e.disabled])")
     assert opts == [[k, k not in available_methods()] for k in METHODS]  # from the server's list
     camera_preset(page, "top")

@@ -6,7 +6,8 @@ a lasso or box in the plot selects every voxel of the map inside that region (PO
 under the view counts them); a voxel picked in 3D is marked in the plot (`pick` events).
 
 A new query only fetches the subsample's scores (/api/projection/scores), never the coordinates.
-The last update's time (request + redraw) is on the card (data-update-ms), for the tests.
+The last update's time (request + redraw) is on the card (data-update-ms), for the tests. Nothing
+is fetched or drawn while the plot is off screen (at least half of it must show).
 */
 
 import { api } from "./api.js";
@@ -17,7 +18,27 @@ import { FONT } from "./plots.js";
 const PLOT = "proj-plot";
 const CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["toImage", "autoScale2d"] };
 const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loading: null, dragmode: "lasso",
-  selRev: 0, clearSel: false };
+  selRev: 0, clearSel: false, visible: false, dirty: null, pickEvent: null };
+
+/** Work for the plot runs only while it is on screen (a tab that never scrolls to the projector asks the
+ * server for nothing and draws nothing: a drawn plot slowed the page's other updates on software WebGL).
+ * Off screen, the latest wish is kept: "load" (a new map or method) or "recolour" (a new query). */
+function whenVisible(kind) {
+  if (P.visible) return kind === "load" ? loadProjection() : recolour();
+  P.dirty = P.dirty === "load" || kind === "load" || !P.data ? "load" : "recolour";
+}
+
+function watchVisibility() {
+  const io = new IntersectionObserver((entries) => {
+    P.visible = entries[entries.length - 1].intersectionRatio >= 0.5;
+    if (!P.visible) return;
+    const kind = P.dirty, pick = P.pickEvent;
+    P.dirty = null; P.pickEvent = null;
+    const work = kind === "load" ? loadProjection() : kind === "recolour" ? recolour() : Promise.resolve();
+    work.then(() => { if (pick) markPick(pick); });
+  }, { threshold: [0, 0.5, 1] });
+  io.observe($("#" + PLOT));
+}
 
 const note = (t) => { $("#proj-note").textContent = t; };
 
@@ -77,7 +98,7 @@ function fillMethods(d) {
 
 /** Load the projection of ``mapId`` unless it is shown or on its way (a map change sends "result" and "view"). */
 function ensureLoaded(mapId) {
-  if (P.loading !== `${mapId || UI.mainId}|${P.method}`) loadProjection();
+  if (P.loading !== `${mapId || UI.mainId}|${P.method}`) whenVisible("load");
 }
 
 async function fetchScores() {
@@ -152,6 +173,7 @@ async function recolour() {
 
 /** Mark the voxel picked in the 3D view (a `pick` event of the session). */
 export async function markPick(d) {
+  if (!P.visible) { P.pickEvent = d; return; }
   if (!P.data || !window.Plotly) return;
   if (!d || !d.hit || d.map_id !== P.data.map_id) { if (P.pick) { P.pick = null; await draw(performance.now(), "unmarked"); } return; }
   const t0 = performance.now();
@@ -185,14 +207,20 @@ async function selected(ev) {
   } catch (e) { toast(e.message); }
 }
 
+function hasSelection() {
+  const el = $("#" + PLOT);
+  return !!(el.layout && (el.layout.selections || []).length) || !!(el.data && el.data.some((t) => t.selectedpoints));
+}
+
 export function bindProjection() {
-  $("#proj-colour").addEventListener("change", (e) => { P.by = e.target.value; recolour(); });
-  $("#proj-method").addEventListener("change", (e) => { P.method = e.target.value; loadProjection(); });
+  $("#proj-colour").addEventListener("change", (e) => { P.by = e.target.value; whenVisible("recolour"); });
+  $("#proj-method").addEventListener("change", (e) => { P.method = e.target.value; whenVisible("load"); });
   const el = $("#" + PLOT);
   on("result", ({ result, moved }) => {
     if (!P.data || (result && result.main_id && result.main_id !== P.data.map_id)) { ensureLoaded(result && result.main_id); return; }
-    if (!moved) { P.selRev += 1; P.clearSel = true; }  // a new query clears the tab's selection: so does the plot
-    if (P.by !== "gt" || P.clearSel) recolour();
+    // a new query clears the tab's selection: so does the plot (redrawn only if it has one, or shows scores)
+    if (!moved && hasSelection()) { P.selRev += 1; P.clearSel = true; }
+    if (P.by !== "gt" || P.clearSel) whenVisible("recolour");
   });
   on("view", () => ensureLoaded(UI.mainId));
   // plotly's own events, once the plot exists
@@ -203,4 +231,5 @@ export function bindProjection() {
     el.on("plotly_deselect", () => api("DELETE", "/api/selection").catch(() => {}));
   };
   hook();
+  watchVisibility();
 }
