@@ -9,9 +9,10 @@ const FILES = { png: "view.png", ply: "voxels.ply", csv: "metrics.csv", json: "m
 /** Download one export of this tab's session (the server renders this tab's view and numbers). */
 async function doExport(kind) {
   let url = `/api/export/${FILES[kind]}`;
-  if (kind === "png") {
+  if (kind === "png") {  // the view's size times 1, 2 or 4, drawn on the server through this tab's camera
     const f = $("#viewer");
-    url += `?width=${Math.max(64, Math.min(4096, f.clientWidth))}&height=${Math.max(64, Math.min(4096, f.clientHeight))}`;
+    url += `?width=${Math.max(64, Math.min(4096, f.clientWidth))}&height=${Math.max(64, Math.min(4096, f.clientHeight))}`
+      + `&scale=${$("#png-scale").value}&transparent=${$("#png-transparent").checked}`;
   }
   busy(true, `exporting ${kind.toUpperCase()}…`);
   try {

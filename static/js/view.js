@@ -1,5 +1,5 @@
-/* The map pickers, the encoder badge, the 3D view (this session's viser page), its height cut and
-camera presets. */
+/* The map pickers, the encoder badge, the 3D view (this session's viser page), its height cut,
+camera presets and look (shading, RGB tint, point size, background). */
 
 import { api, viewerSrc } from "./api.js";
 import { UI, emit, updateHash } from "./store.js";
@@ -58,8 +58,36 @@ export async function setView() {
   finally { busy(false); }
 }
 
+/** viser's own floating control panel ("Connected"): the dashboard adds no controls to it, and
+it covered the top right of the view. The viewer page is ours (same origin, proxied). */
+const VIEWER_CSS = "[data-floating-window] { display: none !important; }";
+
+function styleViewer() {
+  try {
+    const doc = $("#viewer").contentDocument;
+    if (!doc || !doc.head || doc.getElementById("lsm-viewer-css")) return;
+    const st = doc.createElement("style"); st.id = "lsm-viewer-css"; st.textContent = VIEWER_CSS;
+    doc.head.appendChild(st);
+  } catch (e) { /* not loaded yet */ }
+}
+
 /** Load this session's 3D view, with a camera from a link if there is one. */
-export function loadViewer(cam) { $("#viewer").src = viewerSrc(cam); }
+export function loadViewer(cam) {
+  const f = $("#viewer");
+  f.addEventListener("load", styleViewer, { once: true });
+  f.src = viewerSrc(cam);
+}
+
+/** Change the 3D view's look (any of point_scale, shaded, background, rgb_tint) and show it. */
+export async function setStyle(body) {
+  try {
+    const r = await api("POST", "/api/view/style", body);
+    $("#shaded").checked = r.shaded; $("#rgb-tint").checked = r.rgb_tint;
+    $("#point-size").value = r.point_scale; $("#background").value = r.background || "#ffffff";
+    if ("rgb_tint" in body && r.legend) renderLegend(r.legend);
+  } catch (e) { toast(e.message); }
+}
+const setSizeSoon = debounce(() => setStyle({ point_scale: Number($("#point-size").value) }), 150);
 
 export function buildCutModes(cutModes) {
   $("#cut-mode").innerHTML = cutModes.map((m) => `<option value="${esc(m)}">${esc(CUT_LOOK[m] || m)}</option>`).join("");
@@ -101,6 +129,10 @@ export function bindView() {
     if (v === UI.mainId) { toast("Pick a different map to compare with"); e.target.value = UI.compareId || ""; return; }
     UI.compareId = v; showPickers(); await setView();
   });
+  $("#shaded").addEventListener("change", () => setStyle({ shaded: $("#shaded").checked }));
+  $("#rgb-tint").addEventListener("change", () => setStyle({ rgb_tint: $("#rgb-tint").checked }));
+  $("#point-size").addEventListener("input", setSizeSoon);
+  $("#background").addEventListener("change", () => setStyle({ background: $("#background").value }));
   $("#cut-mode").addEventListener("change", () => setCut());
   $("#cut-z").addEventListener("input", () => { $("#cut-value").textContent = `${Number($("#cut-z").value).toFixed(2)} m`; setCutSoon(); });
   $$("[data-cam]").forEach((b) => b.addEventListener("click", async () => {
