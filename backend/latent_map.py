@@ -14,6 +14,27 @@ from .labels import LabelSet, get_label_set
 from .products import dot, row_norms
 
 
+MAX_EXTENT_M = 1e9  # voxel centres, origin and cell size must lie within this many metres
+
+
+def check_frame(origin, cell_size, *, path=None) -> None:
+    """The map frame alone (no indices needed, so header reads can apply it): ``cell_size`` a
+    positive number below :data:`MAX_EXTENT_M` and ``origin`` 3 finite numbers within it. A map
+    whose frame fails cannot have its voxel centres within 1e9 m of (0, 0, 0)."""
+    cell = float(cell_size)
+    if not (cell > 0 and np.isfinite(cell)):
+        raise LSMError(f"expected a positive number of metres, got {cell_size}", path=path, field="cell_size")
+    if cell > MAX_EXTENT_M:
+        raise LSMError(f"cell size {cell:.3g} m; expected a map within 1e9 m of the origin (is the cell size wrong?)",
+                       path=path, field="cell_size")
+    o = np.asarray(origin, dtype=np.float64)
+    if o.shape != (3,) or not np.all(np.isfinite(o)):
+        raise LSMError("expected 3 finite numbers", path=path, field="origin")
+    if np.abs(o).max() > MAX_EXTENT_M:
+        raise LSMError(f"origin {np.abs(o).max():.3g} m from (0, 0, 0); expected a map within 1e9 m of the origin",
+                       path=path, field="origin")
+
+
 @dataclass
 class MapMeta:
     """What produced a map and where it came from."""
@@ -94,12 +115,9 @@ class LatentMap:
                 raise self._err("features", f"expected float16 or float32, got {f.dtype}")
         if f.shape[1] < 1:
             raise self._err("features", "feature dimension D is 0")
-        if not (self.cell_size > 0 and np.isfinite(self.cell_size)):
-            raise self._err("cell_size", f"expected a positive number of metres, got {self.cell_size}")
-        if not np.all(np.isfinite(self.origin)):
-            raise self._err("origin", "expected 3 finite numbers")
+        check_frame(self.origin, self.cell_size, path=self.path)
         corners = self.origin + (np.stack([idx.min(axis=0), idx.max(axis=0)]).astype(np.float64) + 0.5) * self.cell_size
-        if not np.all(np.isfinite(corners)) or np.abs(corners).max() > 1e9:
+        if not np.all(np.isfinite(corners)) or np.abs(corners).max() > MAX_EXTENT_M:
             raise self._err("cell_size", f"voxel centres reach {np.abs(corners).max():.3g} m; expected a map "
                                          f"within 1e9 m of the origin (is the cell size or origin wrong?)")
         # NaN / Inf, and norms in one chunked pass

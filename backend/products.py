@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from .errors import LSMError
 from .threads import single_thread_worker
+from .userdirs import private_dir, user_cache_dir
 
 # Bytes of one block of a product with the raw features once in float32: float16 blocks are converted
 # into a per-thread buffer of this size, which stays in the L2 cache (2 MB per core on the reference
@@ -284,9 +286,7 @@ def _native_source() -> str:
 
 def _native_cache_dir() -> Path:
     d = os.environ.get("LSM_CACHE_DIR")
-    if d:
-        return Path(d)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lsm-inspector"
+    return Path(d) if d else user_cache_dir()
 
 
 def _native_build() -> Path | None:
@@ -302,11 +302,12 @@ def _native_build() -> Path | None:
     for attempt in ("cache", "private"):
         try:
             # a private temporary directory when the cache is not writable (or HOME is unknown)
-            base = _native_cache_dir() if attempt == "cache" else Path(tempfile.mkdtemp(prefix="lsm-native-"))
+            # the library is loaded from there: the folder must be one only this user can write
+            base = (private_dir(_native_cache_dir(), create=True, field="kernel cache") if attempt == "cache"
+                    else Path(tempfile.mkdtemp(prefix="lsm-native-")))
             target = base / f"dot-{key}.so"
             if target.is_file():
                 return target
-            base.mkdir(parents=True, exist_ok=True)
             work = Path(tempfile.mkdtemp(prefix=".build-", dir=base))
             try:
                 (work / "k.c").write_text(src)
@@ -316,7 +317,7 @@ def _native_build() -> Path | None:
             finally:
                 shutil.rmtree(work, ignore_errors=True)
             return target
-        except (OSError, RuntimeError, subprocess.SubprocessError):
+        except (OSError, RuntimeError, subprocess.SubprocessError, LSMError):
             continue
     return None
 

@@ -6,6 +6,18 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+# Per-user caches (the dashboard's eval cache, generated tokens) go to a folder of this test run, never
+# into the user's ~/.cache; the compiled kernels keep their usual cache so they are built once.
+if "LSM_CACHE_DIR" not in os.environ:
+    from backend.userdirs import user_cache_dir  # noqa: E402
+
+    os.environ["LSM_CACHE_DIR"] = str(user_cache_dir())
+import atexit  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="lsm-test-cache-")
+atexit.register(shutil.rmtree, os.environ["XDG_CACHE_HOME"], True)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -191,13 +191,14 @@ def test_coordinates_of_1e20_are_refused(tmp_path, attr, value, capsys):
     one_line(capsys, "far.lsm.h5", "1e9 m")
 
 
-@pytest.mark.xfail(strict=True, reason="`lsm info` reads the header only and prints the 1e20 origin / cell size "
-                                       "(request: read_header checks the extent, backend/io/native.py)")
-def test_info_refuses_coordinates_of_1e20(tmp_path, capsys):
+@pytest.mark.parametrize("attr,value", [("origin", (1e20, 0.0, 0.0)), ("cell_size", 1e20)])
+def test_info_refuses_coordinates_of_1e20(tmp_path, attr, value, capsys):
+    """The header read checks the frame (origin, cell size) from metadata alone."""
     p = write_map(tiny_map(d=384), tmp_path / "far.lsm.h5")
     with h5py.File(p, "a") as h:
-        h.attrs["origin"] = np.array([1e20, 0.0, 0.0])
+        h.attrs[attr] = np.asarray(value, dtype=np.float64)
     assert main(["info", str(p)]) == 2
+    one_line(capsys, "far.lsm.h5", "1e9 m")
 
 
 # ------------------------------------------------------------------------------ modes follow the umask

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import websockets.sync.client
 
-from _server import ViewerClient, running_dashboard, session_headers, viser_frame
+from _server import LIGHT_EVAL, ViewerClient, running_dashboard, session_headers, viser_frame
 from _server import dash, maps  # noqa: F401 - pytest fixtures
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -769,7 +769,7 @@ def test_eval_computed_in_background_and_cached(client, dash, maps):
     assert r["status"] == "done", r
     assert r["source"] in ("computed in the background", "cache")
     assert "/" not in r["out_dir"]  # its name only: no absolute paths in responses
-    out = os.path.join(maps[0].parent, "_eval", r["out_dir"])
+    out = os.path.join(dash.services.eval.cache_dir().parent, r["out_dir"])  # the per-user cache (issue 12 §5)
     for f in ("summary.json", "intra.csv", "inter_pairs.csv.gz", "resolution.csv", "queryability.csv", "report.html"):
         assert os.path.isfile(os.path.join(out, f)), f
     figs = r["figures"]
@@ -795,7 +795,7 @@ def test_eval_dir_option(client, maps, tmp_path):
     info = cat.infos["room01_sim-a"]
     with pytest.raises(LSMError, match="summary.json"):
         EvalPanels(cat, EventBus(), eval_dir=tmp_path).status(info)
-    cache = next((maps[0].parent / "_eval").iterdir())
+    cache = EvalPanels(cat, EventBus(), options=LIGHT_EVAL).cache_dir()
     r = EvalPanels(cat, EventBus(), eval_dir=cache).status(info)
     assert r["status"] == "done" and r["source"].startswith("--eval") and r["figures"]["intra"]["data"]
 

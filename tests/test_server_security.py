@@ -105,8 +105,8 @@ def test_no_get_has_a_side_effect(sdash, maps):
             if "json" in r.headers.get("content-type", ""):  # no absolute paths in responses
                 assert not any(f in r.text for f in folders), (path, r.text[:300])
         assert c.get("/api/eval").json()["status"] == "idle"
-    # (EvalPanels.cache_dir, app/services, still makes the empty folder while looking for a cached result)
-    assert not (eval_dir.exists() and any(eval_dir.rglob("*"))) and list(sdash.export_dir.iterdir()) == []
+    cache = sdash.services.eval.cache_dir()
+    assert not eval_dir.exists() and (cache is None or not cache.exists()) and list(sdash.export_dir.iterdir()) == []
 
 
 def test_post_eval_starts_it(sdash, maps):
@@ -118,7 +118,7 @@ def test_post_eval_starts_it(sdash, maps):
             assert time.time() - t0 < 240
             time.sleep(1.0)
         assert r["status"] == "done", r
-    assert (maps[0].parent / "_eval").is_dir()
+    assert not (maps[0].parent / "_eval").exists() and (sdash.services.eval.cache_dir() / "summary.json").is_file()
 
 
 # ------------------------------------------------------------------------------------------ token

@@ -37,6 +37,8 @@ from urllib.parse import parse_qsl, quote, urlencode, urlsplit
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from backend.userdirs import private_dir, user_cache_dir
+
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 WILDCARD = ("0.0.0.0", "::", "")
 TOKEN_RE = re.compile(r"[A-Za-z0-9._~+/=-]{8,256}")  # safe in a URL query and a cookie value
@@ -84,14 +86,13 @@ def allowed_hosts(bind: str, extra: Iterable[str] = ()) -> frozenset[str]:
 
 def token_file() -> Path:
     """Where a generated token is kept: ``$XDG_CACHE_HOME/lsm-inspector/token`` (default ~/.cache)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "lsm-inspector" / "token"
+    return user_cache_dir("token")
 
 
 def new_token(path: Path | None = None) -> tuple[str, Path]:
     """A fresh random token, written to ``path`` (default :func:`token_file`) readable by the user only (0600)."""
     path = Path(path or token_file())
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    private_dir(path.parent, create=True, field="token")  # a folder only this user can write (or LSMError)
     token = secrets.token_urlsafe(32)
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)

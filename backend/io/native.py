@@ -23,7 +23,7 @@ from .. import __version__
 from ..errors import LSMError
 from ..jsonsafe import clean
 from ..labels import get_label_set
-from ..latent_map import LatentMap, MapMeta
+from ..latent_map import LatentMap, MapMeta, check_frame
 from ..progress import Progress, tick
 from .atomic import atomic_path
 from .safety import native_dtype, regular_file, stored_dataset
@@ -163,9 +163,11 @@ def read_header(path: str | Path) -> MapHeader:
         with h:
             fd = _check(h, path)
             meta = _meta(h, path)
+            cell, origin = _attr(h, path, "cell_size", float), _attr(h, path, "origin", "vec3")
+            check_frame(origin, cell, path=path)
             return MapHeader(path=path, scene=meta.scene, method=meta.method, encoder=meta.encoder,
-                             label_set=meta.label_set, cell_size=_attr(h, path, "cell_size", float),
-                             origin=tuple(float(x) for x in _attr(h, path, "origin", "vec3")),
+                             label_set=meta.label_set, cell_size=cell,
+                             origin=tuple(float(x) for x in origin),
                              n_voxels=int(fd.shape[0]), dim=int(fd.shape[1]), dtype=str(fd.dtype),
                              simulated=meta.simulated, has_labels="labels" in h, has_instances="instances" in h,
                              has_rgb="rgb" in h, has_weights="weights" in h,
