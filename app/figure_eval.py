@@ -114,8 +114,8 @@ def _height(name: str, style: str, width_in: float, n_groups: int) -> float:
     h = ratio * width_in
     if name == "boxplots":
         h = max(h, 2.6)
-    if style == "slides":
-        h = min(h, width_in * 9 / 16)
+    if style == "slides":  # a 16:9 slide
+        h = width_in * 9 / 16
     return round(h, 3)
 
 
@@ -338,7 +338,7 @@ def eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", default=",".join(FIGURES), metavar="|".join(FIGURES),
                    help="comma-separated figures to make (default all)")
     p.add_argument("--style", default="paper", choices=F.STYLES,
-                   help="paper: 8 pt text, no titles in the image, IEEE widths (default); slides: 16 pt, titles")
+                   help="paper: 8 pt text, no titles in the image, IEEE widths (default); slides: 14 pt, titles, 16:9")
     p.add_argument("--width", default=None, metavar="column|page|INCHES",
                    help="figure width: column 3.5 in, page 7.16 in, or inches (default: per figure; the per-label "
                         "box plots page, the others column; slides 10 in)")

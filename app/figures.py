@@ -442,13 +442,13 @@ def all_figures(tables: Mapping, *, simulated: bool = False) -> dict[str, go.Fig
 # ============================================================================================ styles
 
 STYLES = ("paper", "slides")
-STYLE_FONT_PT = {"paper": 8, "slides": 16}
+STYLE_FONT_PT = {"paper": 8, "slides": 14}
 
 
 def styled(fig: go.Figure, *, style: str = "paper", width_in: float = 3.5, height_in: float = 2.5) -> go.Figure:
     """A copy of ``fig`` for a document: ``width_in`` x ``height_in`` inches (plotly px at 96 per
     inch, so PDF / SVG come out at that size and a PNG at ``scale = dpi / 96`` has inches x dpi
-    pixels), every text at the style's point size (8 pt for ``paper``, 16 pt for ``slides``).
+    pixels), every text at the style's point size (8 pt for ``paper``, 14 pt for ``slides``).
 
     ``paper`` has no title and no simulated note in the image (the caption file says what is drawn
     and that the maps are simulated) and tight margins; subplot titles shrink to the group name.
@@ -474,14 +474,11 @@ def styled(fig: go.Figure, *, style: str = "paper", width_in: float = 3.5, heigh
                                     t=int((2.5 + 1.4 * rows_above) * px)))
     # the legend goes below the x axis title, at the bottom of the figure, with room for its rows
     width_px = width_in * 96
-    rows, used = 1, 0.0
-    for t in f.data:
-        if t.showlegend is False or not t.name:
-            continue
-        w = 2.6 * px + 0.55 * px * len(re.sub(r"<[^>]+>", "", t.name))
-        if used and used + w > width_px - 10:
-            rows, used = rows + 1, 0.0
-        used += w
+    # plotly puts a horizontal legend in one row if it fits, else in columns as wide as its widest entry
+    widths = [2.6 * px + 0.58 * px * len(re.sub(r"<[^>]+>", "", t.name)) for t in f.data
+              if t.showlegend is not False and t.name]
+    avail = width_px - 10
+    rows = 1 if sum(widths) <= avail else math.ceil(len(widths) / max(1, int(avail // max(widths))))
     m = f.layout.margin
     f.update_layout(width=width_px, height=height_in * 96,
                     font=dict(family=FONT["family"], size=px, color="#000"),

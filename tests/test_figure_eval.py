@@ -178,7 +178,8 @@ def test_slides_style_only_and_errors(eval_dir, tmp_path):
     assert svg_size(svg)[0] == pytest.approx(8 * 96, abs=0.6)
     assert "Map size against cell size" in svg and "Gbit" in svg and "Gb)" not in svg
     sizes = {float(s) for s in re.findall(r"font-size: ?([\d.]+)px", svg)}
-    assert any(abs(s - 16 * 96 / 72) < 0.01 for s in sizes) and min(sizes) > 21  # 16 pt text, a larger title
+    assert any(abs(s - 14 * 96 / 72) < 0.01 for s in sizes) and min(sizes) > 18  # 14 pt text, a larger title
+    assert svg_size(svg)[1] == pytest.approx(8 * 96 * 9 / 16, abs=0.6)  # 16:9
     # a folder that is not an eval run, an unknown figure: one line, exit 2
     p = lsm("figure", tmp_path, check=False)
     assert p.returncode == 2 and "summary.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1
