@@ -209,3 +209,13 @@ def test_errors_are_one_line(maps, tmp_path, capsys):
                                         "--out", out])
     assert "unknown figure" in _error(capsys, ["figure", "nothing", *good])
     assert not (tmp_path / "x.png").exists()
+
+
+def test_long_queries_wrap_to_two_lines():
+    from app.render.grid import GridLayout, wrap
+
+    lay = GridLayout(3.5, 1, 5, 0.75)
+    assert wrap("\u201csofa\u201d", lay.panel_w, lay.font_px) == ["\u201csofa\u201d"]
+    lines = wrap("\u201ca place to relax after work\u201d", lay.panel_w, lay.font_px)
+    assert len(lines) == 2 and " ".join(lines) == "\u201ca place to relax after work\u201d"
+    assert GridLayout(3.5, 1, 5, 0.75, 2).height > lay.height

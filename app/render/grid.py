@@ -67,9 +67,11 @@ class GridLayout:
     def gap(self) -> float:
         return 3.0
 
+    header_lines: int = 1  # of the query names above the first row (long ones wrap to 2)
+
     @property
-    def header(self) -> float:  # the query names above the first row
-        return self.font_px * 1.5
+    def header(self) -> float:
+        return self.font_px * (0.3 + 1.2 * self.header_lines)
 
     @property
     def row_title(self) -> float:  # "method / encoder" above each row
@@ -122,7 +124,8 @@ def grid_figure(panels: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str
     images, notes, shapes = [], [], []
     for c, text in enumerate(col_labels):
         x, _ = lay.panel_origin(0, c)
-        notes.append(dict(x=x + lay.panel_w / 2, y=H - lay.header / 2, text=_escape(f"\u201c{text}\u201d"),
+        lines = wrap(f"\u201c{text}\u201d", lay.panel_w, f)
+        notes.append(dict(x=x + lay.panel_w / 2, y=H - lay.header / 2, text="<br>".join(map(_escape, lines)),
                           xanchor="center", yanchor="middle", showarrow=False, font=font))
     for r, label in enumerate(row_labels):
         x, y = lay.panel_origin(r, 0)
@@ -151,6 +154,21 @@ def grid_figure(panels: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str
                       plot_bgcolor="white", showlegend=False, font=font, images=images, annotations=notes,
                       shapes=shapes, xaxis=dict(range=[0, W], **axis), yaxis=dict(range=[0, H], **axis))
     return fig
+
+
+def wrap(text: str, width: float, font_px: float, *, max_lines: int = 2) -> list[str]:
+    """``text`` broken at spaces into at most ``max_lines`` lines of about ``width`` px (a Helvetica
+    character is ~0.5 em wide on average); the last line takes the rest."""
+    per_line = max(4, int(width / (0.5 * font_px)))
+    lines: list[str] = []
+    for word in text.split(" "):
+        if lines and len(lines[-1]) + 1 + len(word) <= per_line:
+            lines[-1] += " " + word
+        elif len(lines) < max_lines:
+            lines.append(word)
+        else:
+            lines[-1] += " " + word
+    return lines
 
 
 def _escape(text: str) -> str:
@@ -234,6 +252,8 @@ def figure_queries(maps: Sequence[str | Path], params: Sequence, *, out: str | P
         rows.append((row_label(m), masks, MapView.of(m, camera, height_cut=height_cut)))
     views = [v for _, _, v in rows]
     lay = GridLayout(width_in, len(rows), len(params), min(max(aspect_of(views), 0.35), 1.6))
+    lay = GridLayout(width_in, len(rows), len(params), lay.aspect,
+                     max(len(wrap(f"\u201c{t}\u201d", lay.panel_w, lay.font_px)) for t in texts))
     if (lay.width * dpi / CSS_PX_PER_IN) * (lay.height * dpi / CSS_PX_PER_IN) > MAX_PIXELS:
         raise LSMError(f"{lay.width_in:g} x {lay.height / CSS_PX_PER_IN:.1f} in at {dpi:g} dpi is more than "
                        f"{MAX_PIXELS / 1e6:.0f} Mpx; lower --dpi or --width", field="--dpi")

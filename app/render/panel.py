@@ -71,7 +71,9 @@ class MapView:
     def render(self, mask: np.ndarray, frame: Frame, *, rgb_tint: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 picture of this map with ``mask`` (N,) as matches, white background."""
         rgb, depth = rasterise_splat(self.faces, self.colours(mask, rgb_tint=rgb_tint), frame)
-        dark = edge_darkening(depth, scale=self.m.cell_size)
+        # outlines at full strength from 4 px per cell; weaker below, where every voxel step would be one
+        px_per_cell = self.m.cell_size / frame.metres_per_px
+        dark = edge_darkening(depth, scale=self.m.cell_size, strength=1.6 * min(1.0, max(0.2, px_per_cell / 4)))
         empty = ~np.isfinite(depth)
         out = np.where(empty[..., None], 1.0, rgb * dark[..., None])
         return np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
