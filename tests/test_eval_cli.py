@@ -214,3 +214,29 @@ def test_reference_preset_and_errors(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "missing"), "--out", str(tmp_path / "z"), "--quiet"]) == 2
     assert find_maps([tmp_path])  # the inputs are untouched
 
+
+
+def test_each_convention_has_a_flag(tmp_path, capsys):
+    """Every option on which the presets differ (CONVENTIONS) can be set alone from `lsm eval`; a
+    bad value is one line (exit 2), not a traceback."""
+    import json
+
+    from app.cli import build_parser
+
+    helptext = build_parser().parse_args(["eval", "x", "--out", "y"])  # parses: every flag is registered
+    assert helptext.unlisted is None and helptext.topdown_pad is None
+    for k in range(2):
+        _random_map(tmp_path, f"r{k}", k)
+    out = tmp_path / "res"
+    rc = main(["eval", str(tmp_path), "--out", str(out), "--modes", "segmentation", "--resolutions", "0.05",
+               "--segmentation-candidates", "mpcat40+void", "--no-topdown-pad", "--absent", "eps",
+               "--no-figures", "--quiet"])
+    assert rc == 0
+    opts = json.loads((out / "summary.json").read_text())["options"]
+    assert (opts["preset"], opts["segmentation_candidates"], opts["topdown_pad"], opts["absent"]) == \
+        ("paper", "mpcat40+void", False, "eps")
+    assert opts["unlisted"] == "compete"  # the others keep the preset's value
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path), "--out", str(tmp_path / "bad"), "--absent", "sometimes", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "absent" in err and len(err.strip().splitlines()) == 1

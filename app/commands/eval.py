@@ -10,6 +10,7 @@ import argparse
 from app.progress import progress_bar
 from backend.errors import LSMError
 from backend.evaluation import PRESETS, QUERY_SETS, EvalOptions
+from backend.evaluation.options import CONVENTIONS
 from backend.io.atomic import check_target
 from backend.query import mode_names, option
 
@@ -46,6 +47,9 @@ def _subsample(text: str):
     return v
 
 
+EXPLICIT = ("queries", "templates", "subsample")  # conventions that have their own flag above
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "eval", help="evaluate maps: queryability, distinctness, resolution; tables and an HTML report",
@@ -71,6 +75,19 @@ def register(sub) -> None:
                    help="cell sizes of the resolution sweep in metres (default 0.05,0.1,0.2)")
     p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="paper (default) or reference: the authors' released code (methods.md §8)")
+    conv = p.add_argument_group(
+        "conventions", "each option on which the presets differ (docs/methods.md §8), to set one alone; "
+                       "default: the preset's value")
+    for c in CONVENTIONS:
+        if c.name in EXPLICIT:
+            continue
+        flag = "--" + c.name.replace("_", "-")
+        if isinstance(c.paper, bool):
+            conv.add_argument(flag, dest=c.name, action=argparse.BooleanOptionalAction, default=None,
+                              help=f"{c.title} (paper: {c.paper}, reference: {c.reference})")
+        else:
+            conv.add_argument(flag, dest=c.name, default=None, metavar="VALUE",
+                              help=f"{c.title} (paper: {c.paper}, reference: {c.reference})")
     p.add_argument("--encoder", default=None, help="text encoder id (default: each map's recorded encoder)")
     p.add_argument("--force-encoder", action="store_true",
                    help="accept an encoder whose id differs from the maps' (same dimension required)")
@@ -105,7 +122,8 @@ def run(args) -> int:
         res = evaluate(maps, preset=args.preset, modes=args.modes, queries=queries, templates=args.templates,
                        subsample="default" if args.subsample is False else args.subsample, seed=args.seed,
                        resolutions=args.resolutions, encoder=args.encoder,
-                       force_encoder=args.force_encoder, jobs=args.jobs, progress=sub)
+                       force_encoder=args.force_encoder, jobs=args.jobs, progress=sub,
+                       **{c.name: getattr(args, c.name) for c in CONVENTIONS if c.name not in EXPLICIT})
         with staged_output(out) as tmp:  # every file in a temporary folder, moved in at the end
             write_results(res, tmp)
             progress(0.92, "report")

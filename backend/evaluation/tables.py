@@ -41,7 +41,7 @@ COLUMNS = {
     "inter_pairs": ["method", "encoder", "map_a", "label_a", "n_a", "map_b", "label_b", "n_b", "w2", "matching"],
     "inter_summary": ["kind", "method", "encoder", "label", "rank", "n_sets", "n_skipped_sets", "n_voxels", "n_pairs",
                       "n_matching", "n_non_matching", "median_matching", "median_non_matching", "ratio", "H", "p",
-                      "n_labels", "n_above_one", "mean_intra_ratio"],
+                      "worse_than_chance", "n_labels", "n_above_one", "mean_intra_ratio"],
     "resolution": ["method", "encoder", "cell_size", "mode", "n_maps", "n_voxels", "map_bits", "map_gb", "n_rows", "f1",
                    "precision", "recall", "iou", "micro_f1", "micro_precision", "micro_recall", "micro_iou",
                    "n_nan_f1", "mean_ap"],
