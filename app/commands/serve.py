@@ -27,7 +27,7 @@ def register(sub) -> None:
                    help="accept an encoder whose id differs from the map's (same dimension required)")
     p.add_argument("--eval", dest="eval_dir", default=None,
                    help="folder of an `lsm eval` run for the distinctness panels (default: computed on first need "
-                        "and cached beside the maps)")
+                        "and cached in the user's cache, ~/.cache/lsm-inspector/eval/)")
     p.add_argument("--export-dir", default=None, help="folder for exports saved by the server (default ./exports)")
     p.add_argument("--session-timeout", type=float, default=1800.0, metavar="S",
                    help="drop a browser tab's session after S seconds without requests, viewer or event stream "

@@ -420,7 +420,7 @@ class EvalResponse(JobStatus):
     source: Annotated[Optional[str], AfterValidator(eval_source)] = Field(
         None, description="where the result comes from: --eval DIR (its name only), cache, or computed")
     out_dir: Annotated[Optional[str], AfterValidator(file_name)] = Field(
-        None, description="the folder of the `lsm eval` output (its name only: the cache beside the maps is _eval/NAME)")
+        None, description="the folder of the `lsm eval` output (its name only: the per-user cache folder <user cache>/lsm-inspector/eval/NAME)")
     figures: Optional[dict[str, Any]] = Field(None, description="plotly figure JSON per panel")
     summary: Optional[dict[str, Any]] = None
 

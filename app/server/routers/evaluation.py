@@ -1,6 +1,6 @@
 """Evaluation: distinctness and resolution panels from a cached `lsm eval` result (shared by every tab).
 
-Only ``POST /api/eval`` starts the computation (it writes ``<maps>/_eval/``); ``GET`` only reads,
+Only ``POST /api/eval`` starts the computation (it writes the per-user eval cache, ``~/.cache/lsm-inspector/eval/``); ``GET`` only reads,
 so a cross-site link or image tag cannot start it (issue 12 §4: no GET has a side effect).
 """
 
