@@ -250,6 +250,7 @@ def figure_queries(maps: Sequence[str | Path], params: Sequence, *, out: str | P
         get_mode(params[0].mode).prepare_map(m, params[0], enc, texts, cache=cache)
         masks = [run(m, p, enc, force_encoder=force_encoder, cache=cache).mask for p in params]
         rows.append((row_label(m), masks, MapView.of(m, camera, height_cut=height_cut)))
+        del m, cache  # one map's features in memory at a time
     views = [v for _, _, v in rows]
     lay = GridLayout(width_in, len(rows), len(params), min(max(aspect_of(views), 0.35), 1.6))
     lay = GridLayout(width_in, len(rows), len(params), lay.aspect,

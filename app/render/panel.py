@@ -39,9 +39,11 @@ def cut_height(m: LatentMap, height_cut) -> float | None:
 
 @dataclass
 class MapView:
-    """The visible faces of map ``m`` (above the height cut removed) under ``camera``."""
+    """The visible faces of a map (above the height cut removed) under ``camera``; it keeps what its
+    pictures need (cell size, the kept voxels' brightness), not the map and its features."""
 
-    m: LatentMap
+    cell_size: float
+    brightness: np.ndarray | None  # (len(rows),) RGB luminance in [0, 1] of the kept voxels, None without RGB
     camera: Camera
     rows: np.ndarray  # the map rows kept by the height cut
     faces: Faces  # face.rows index into ``rows``
@@ -56,24 +58,24 @@ class MapView:
             raise LSMError(f"no voxel is at or below the height cut {z:g} m", path=m.path, field="--height-cut")
         faces = visible_faces(m.indices[rows], centres[rows], m.cell_size, camera)
         q = faces.corners.reshape(-1, 3) @ camera.basis[:2].T
-        return cls(m, camera, rows, faces, np.stack([q.min(axis=0), q.max(axis=0)]))
+        lum = None if m.rgb is None else (np.asarray(m.rgb, float)[rows] @ [0.299, 0.587, 0.114]) / 255.0
+        return cls(float(m.cell_size), lum, camera, rows, faces, np.stack([q.min(axis=0), q.max(axis=0)]))
 
     def colours(self, mask: np.ndarray, *, rgb_tint: bool = False) -> np.ndarray:
         """(F, 3) float face colours: orange matches, blue non-matches (``rgb_tint``: blue scaled by
         the voxel's RGB brightness), times the face's light."""
         mask = np.asarray(mask, bool)[self.rows]
         base = np.where(mask[:, None], np.array(colours.MATCH, float), np.array(colours.NON_MATCH, float)) / 255.0
-        if rgb_tint and self.m.rgb is not None:
-            lum = (np.asarray(self.m.rgb, float)[self.rows] @ [0.299, 0.587, 0.114]) / 255.0
-            base = np.where(mask[:, None], base, base * (0.45 + 0.75 * lum)[:, None])
+        if rgb_tint and self.brightness is not None:
+            base = np.where(mask[:, None], base, base * (0.45 + 0.75 * self.brightness)[:, None])
         return np.clip(base[self.faces.rows] * self.faces.shade[:, None], 0.0, 1.0)
 
     def render(self, mask: np.ndarray, frame: Frame, *, rgb_tint: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 picture of this map with ``mask`` (N,) as matches, white background."""
         rgb, depth = rasterise_splat(self.faces, self.colours(mask, rgb_tint=rgb_tint), frame)
         # outlines at full strength from 4 px per cell; weaker below, where every voxel step would be one
-        px_per_cell = self.m.cell_size / frame.metres_per_px
-        dark = edge_darkening(depth, scale=self.m.cell_size, strength=1.6 * min(1.0, max(0.2, px_per_cell / 4)))
+        px_per_cell = self.cell_size / frame.metres_per_px
+        dark = edge_darkening(depth, scale=self.cell_size, strength=1.6 * min(1.0, max(0.2, px_per_cell / 4)))
         empty = ~np.isfinite(depth)
         out = np.where(empty[..., None], 1.0, rgb * dark[..., None])
         return np.round(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8)
