@@ -142,7 +142,8 @@ def figures(tables: Mapping, *, only: Sequence[str] = FIGURES) -> dict[str, tupl
             sim + ["Intra-map distinctness: histogram (density) of the dispersion ratios ", C_LM,
                    " of every (map, label) per method, with a Gaussian KDE (Scott's rule); vertical lines: the "
                    "means, dotted: ratio 1 (below 1 a label is tighter than its map). " + "; ".join(counts) + "."]))
-    if "inter" in only:
+    has_pairs = bool(len((tables["inter_pairs"] or {}).get("w2") or []))  # W2 needs 2+ maps of a method
+    if "inter" in only and has_pairs:
         fig = F.w2_histograms(tables["inter_pairs"])
         subs = (fig.layout.meta or {}).get("subtitles") or []
         out["w2_histograms"] = ("inter", fig, Caption(
@@ -150,7 +151,7 @@ def figures(tables: Mapping, *, only: Sequence[str] = FIGURES) -> dict[str, tupl
                    "of different maps of one method, matching pairs (same label, orange) and non-matching pairs "
                    "(blue) as fractions of their pairs on a log axis; dashed lines: medians. "
                    + "; ".join(subs) + "."]))
-    if "boxplots" in only:
+    if "boxplots" in only and has_pairs:
         label_rows = [r for r in tables["inter_summary"] if r.get("kind") == "label"]
         for gi, (method, enc) in enumerate(F._groups(label_rows)):
             fig = F.label_boxplots(tables["inter_pairs"], tables["inter_summary"], method=method, encoder=enc)
@@ -358,9 +359,12 @@ def run_cli(eval_dir: str, argv: Sequence[str]) -> int:
         return int(e.code or 0)
     only = tuple(o.strip() for o in a.only.split(",") if o.strip())
     out = Path(a.out) if a.out else Path(eval_dir) / f"figures-{a.style}"
-    read_eval(eval_dir)  # the folder first: a wrong EVAL_DIR is the likelier mistake
+    t = read_eval(eval_dir)  # the folder first: a wrong EVAL_DIR is the likelier mistake
     written = write_figures(eval_dir, out, only=only, style=a.style, width=parse_width(a.width),
                             formats=_formats(a.format), dpi=a.dpi)
     names = sorted({w.stem for w in written})
     print(f"{len(written)} files in {out}/: " + ", ".join(names))
+    if any(o in only for o in ("inter", "boxplots")) and not len((t["inter_pairs"] or {}).get("w2") or []):
+        print("note: no inter-map W2 pairs in this run (W2 needs two or more maps of one method and encoder): "
+              "no inter-map histograms or per-label box plots")
     return 0

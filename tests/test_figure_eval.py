@@ -219,3 +219,17 @@ def test_page_charts_keep_marks_apart_and_name_their_files(page):
         with page.expect_download(timeout=60_000) as dl:
             page.click(f'.plot-tools[data-plot="{plot}"] button:has-text("SVG")')
         assert dl.value.suggested_filename == f"{name}.svg"
+
+
+def test_a_run_without_w2_pairs_skips_those_figures_and_says_so(eval_dir, tmp_path):
+    """One map per method (as the dashboard's two-room set): no W2 pairs, so no histogram or box
+    plot (they would be empty), and a note says why."""
+    s = json.loads((eval_dir / "summary.json").read_text())
+    s["inter_pairs"] = {k: [] for k in s["inter_pairs"]}
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps(s))
+    p = lsm("figure", run, "--only", "inter,boxplots,intra", "--format", "svg", "--out", tmp_path / "f")
+    assert sorted(x.name for x in (tmp_path / "f").iterdir()) == ["intra_ratios.svg", "intra_ratios.tex",
+                                                                  "intra_ratios.txt"]
+    assert "no inter-map W2 pairs" in p.stdout
