@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import os
 import stat
 import threading
@@ -29,6 +30,7 @@ import numpy as np
 
 from .errors import LSMError
 from .labels import get_templates, readable
+from .limits import check_budget
 
 MAX_TEXT_CHARS = 1000
 MAX_BATCH = 4096
@@ -207,6 +209,8 @@ class TableEncoder:
                 if "texts" not in z or "vectors" not in z:
                     raise LSMError(f"expected arrays 'texts' and 'vectors', found {sorted(z.files)}",
                                    path=path, field="encoder")
+                for name in ("texts", "vectors"):
+                    _check_member(z.zip, name, path)
                 texts, vectors = z["texts"], z["vectors"]
         except LSMError:
             raise
@@ -242,6 +246,22 @@ class TableEncoder:
             raise LSMError(f"text {missing[0]!r}{', ' + repr(missing[1]) if len(missing) > 1 else ''}"
                            f"{more} is not in the embedding table {self.id}", field="query")
         return self._vectors[[self._table[t] for t in texts]].copy()
+
+
+def _check_member(zf: zipfile.ZipFile, name: str, path: Path) -> None:
+    """Refuse an archive member whose .npy header declares more bytes than the member holds or than
+    the memory budget allows, before numpy allocates the declared shape (a 200-byte zip may declare
+    a 1e12 x 512 array)."""
+    info = zf.getinfo(f"{name}.npy")
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(f)
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > info.file_size:
+        raise LSMError(f"'{name}' declares {dtype} {tuple(shape)} ({nbytes} bytes) but the archive holds "
+                       f"{info.file_size} bytes for it; truncated or forged", path=path, field=name)
+    check_budget(info.file_size, path=path, field=name, what=f"'{name}'")
 
 
 def read_table_file(file: str) -> tuple[Path, bytes]:

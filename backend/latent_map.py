@@ -25,14 +25,14 @@ def check_frame(origin, cell_size, *, path=None) -> None:
     if not (cell > 0 and np.isfinite(cell)):
         raise LSMError(f"expected a positive number of metres, got {cell_size}", path=path, field="cell_size")
     if cell > MAX_EXTENT_M:
-        raise LSMError(f"cell size {cell:.3g} m; expected a map within 1e9 m of the origin (is the cell size wrong?)",
-                       path=path, field="cell_size")
+        raise LSMError(f"voxel centres reach beyond 1e9 m with a cell size of {cell:.3g} m; expected a map within "
+                       f"1e9 m of the origin (is the cell size wrong?)", path=path, field="cell_size")
     o = np.asarray(origin, dtype=np.float64)
     if o.shape != (3,) or not np.all(np.isfinite(o)):
         raise LSMError("expected 3 finite numbers", path=path, field="origin")
     if np.abs(o).max() > MAX_EXTENT_M:
-        raise LSMError(f"origin {np.abs(o).max():.3g} m from (0, 0, 0); expected a map within 1e9 m of the origin",
-                       path=path, field="origin")
+        raise LSMError(f"voxel centres reach about {np.abs(o).max():.3g} m (the origin); expected a map within 1e9 m "
+                       f"of (0, 0, 0) (is the origin wrong?)", path=path, field="origin")
 
 
 @dataclass

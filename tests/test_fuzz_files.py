@@ -676,8 +676,6 @@ def test_tables_corpus_through_the_cli(tmp_path, cli):
                            "--force-encoder", "--json"]), expect, needle, f"table {name}")
 
 
-@pytest.mark.xfail(strict=True, reason="backend/encoders.py allocates a table's declared shape before checking it "
-                   "against the archive (a 1.8 PiB MemoryError traceback); requested from its owner")
 def test_table_with_a_forged_shape_is_one_line(tmp_path, cli):
     m = good_native(tmp_path / "eight.lsm.h5", n=10, d=8, encoder="table:forged.npz")
     check_run(cli.run(["query", m, "sofa", "--mode", "threshold", "--encoder", f"table:{forged_table(tmp_path)}",

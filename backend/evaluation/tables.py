@@ -42,8 +42,8 @@ COLUMNS = {
     "inter_summary": ["kind", "method", "encoder", "label", "rank", "n_sets", "n_skipped_sets", "n_voxels", "n_pairs",
                       "n_matching", "n_non_matching", "median_matching", "median_non_matching", "ratio", "H", "p",
                       "worse_than_chance", "n_labels", "n_above_one", "mean_intra_ratio"],
-    "resolution": ["method", "encoder", "cell_size", "mode", "n_maps", "n_voxels", "map_bits", "map_gb", "n_rows", "f1",
-                   "precision", "recall", "iou", "micro_f1", "micro_precision", "micro_recall", "micro_iou",
+    "resolution": ["method", "encoder", "cell_size", "mode", "source", "n_maps", "n_voxels", "map_bits", "map_gb",
+                   "n_rows", "f1", "precision", "recall", "iou", "micro_f1", "micro_precision", "micro_recall", "micro_iou",
                    "n_nan_f1", "mean_ap"],
 }
 FILES = {"queryability": "queryability.csv", "queryability_summary": "queryability_summary.csv",

@@ -32,6 +32,7 @@ FORMAT = "lsm-inspector-map"
 FORMAT_VERSION = 1
 SUFFIX = ".lsm.h5"
 OPTIONAL = {"labels": np.int16, "instances": np.int32, "rgb": np.uint8, "weights": np.float32}
+SHAPES = {"labels": (), "instances": (), "rgb": (3,), "weights": ()}  # per-voxel shape of each optional dataset
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,19 @@ def _check(h: h5py.File, path: Path) -> h5py.Dataset:
     fd = h["features"]
     if fd.ndim != 2 or native_dtype(fd.dtype) not in (np.float16, np.float32):
         raise LSMError(f"expected float16/float32 (N, D), got {fd.dtype} {fd.shape}", path=path, field="features")
+    # shapes from the metadata, so a header read refuses what read_map would (no data is read)
+    idx = h["indices"]
+    if idx.ndim != 2 or idx.shape[1] != 3 or idx.dtype.kind not in "iu":
+        raise LSMError(f"expected an integer array (N, 3), got {idx.dtype} {idx.shape}", path=path, field="indices")
+    n = idx.shape[0]
+    if n == 0:
+        raise LSMError("the map has no voxels (N = 0)", path=path, field="indices")
+    if fd.shape[0] != n or fd.shape[1] == 0:
+        raise LSMError(f"expected (N={n}, D), got shape {fd.shape}", path=path, field="features")
+    for name, tail in SHAPES.items():
+        if name in h and h[name].shape != (n, *tail):
+            raise LSMError(f"expected shape {(n, *tail)} (one row per voxel), got {h[name].shape}",
+                           path=path, field=name)
     return fd
 
 

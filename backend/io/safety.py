@@ -24,10 +24,10 @@ import h5py
 import numpy as np
 
 from ..errors import LSMError
+from ..limits import DEFAULT_BUDGET, _gib, check_budget, memory_budget  # noqa: F401  (re-exported)
 
 __all__ = ["regular_file", "memory_budget", "check_budget", "stored_dataset", "native_dtype", "DEFAULT_BUDGET"]
 
-DEFAULT_BUDGET = 8 << 30
 _LAYOUTS = {h5py.h5d.CONTIGUOUS: "contiguous", h5py.h5d.CHUNKED: "chunked", h5py.h5d.COMPACT: "compact"}
 
 
@@ -55,32 +55,6 @@ def regular_file(path: str | Path, *, field: str | None = None, missing: str = "
     if not stat.S_ISREG(st.st_mode):
         raise LSMError(f"is {_kind(st.st_mode)}; expected a regular file", path=path, field=field)
     return path
-
-
-def memory_budget() -> int:
-    """Bytes a reader may allocate for one file: env ``LSM_MEMORY_BUDGET`` (an integer), default 8 GiB."""
-    raw = os.environ.get("LSM_MEMORY_BUDGET", "").strip()
-    if not raw:
-        return DEFAULT_BUDGET
-    try:
-        v = int(float(raw))
-    except ValueError:
-        raise LSMError(f"expected a number of bytes, got {raw!r}", field="LSM_MEMORY_BUDGET") from None
-    if v <= 0:
-        raise LSMError(f"expected a positive number of bytes, got {raw!r}", field="LSM_MEMORY_BUDGET")
-    return v
-
-
-def _gib(n: int | float) -> str:
-    return f"{n / (1 << 30):.3g} GiB" if n >= (1 << 26) else f"{int(n)} bytes"
-
-
-def check_budget(nbytes: int | float, *, path: str | Path | None, field: str | None, what: str) -> None:
-    """Refuse ``what`` if it needs more than :func:`memory_budget` bytes."""
-    budget = memory_budget()
-    if nbytes > budget:
-        raise LSMError(f"{what} needs {_gib(nbytes)}, more than the memory budget of {_gib(budget)} "
-                       f"(set LSM_MEMORY_BUDGET to raise it)", path=path, field=field)
 
 
 def _declared_bytes(ds: h5py.Dataset) -> int:
