@@ -186,7 +186,8 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     # off screen the panel asks for nothing; scrolled into view it loads and draws
     time.sleep(1.0)
     assert not page.get_attribute("#projection-card", "data-seq")
-    page.locator("#projection-card").scroll_into_view_if_needed()
+    assert "in view" in page.inner_text("#proj-desc")
+    page.locator("#proj-plot").evaluate("e => e.scrollIntoView()")
     page.wait_for_function("document.querySelector('#projection-card').dataset.seq", timeout=30_000)
     assert "PCA of all" in page.inner_text("#proj-desc")
     opts = page.eval_on_selector_all("#proj-method option", "els => els.map(e => [e.value, e.disabled])")

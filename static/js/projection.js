@@ -26,6 +26,7 @@ const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loadi
 function whenVisible(kind) {
   if (P.visible) return kind === "load" ? loadProjection() : recolour();
   P.dirty = P.dirty === "load" || kind === "load" || !P.data ? "load" : "recolour";
+  if (P.dirty === "load") $("#proj-desc").textContent = "The projection is drawn when this panel is in view (scroll down).";
 }
 
 function watchVisibility() {
