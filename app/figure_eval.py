@@ -26,11 +26,12 @@ from backend.errors import LSMError
 from backend.io.atomic import atomic_path, check_target
 
 from . import figures as F
+from .render.grid import WIDTHS  # IEEE column / page width in inches: one table for every figure
+from .render.grid import parse_width as _parse_width
 from .report import render_images
 
 FIGURES = ("intra", "inter", "boxplots", "resolution", "mapsize", "table1")  # --only
 FORMATS = ("pdf", "svg", "png")
-WIDTHS = {"column": 3.5, "page": 7.16}  # IEEE column / page width in inches
 # default width per figure and style; height = ratio x width (slides: at most 16:9)
 DEFAULT_WIDTH = {"paper": {"intra": "column", "inter": "column", "boxplots": "page", "resolution": "column",
                            "mapsize": "column"},
@@ -91,15 +92,7 @@ def parse_width(text: str | None) -> float | None:
     """``column`` (3.5 in), ``page`` (7.16 in) or inches; None: each figure's default."""
     if text is None:
         return None
-    if text in WIDTHS:
-        return WIDTHS[text]
-    try:
-        w = float(text)
-    except ValueError:
-        w = math.nan
-    if not 0.5 <= w <= 40:
-        raise LSMError(f"--width must be column, page or inches between 0.5 and 40, not {text!r}", field="--width")
-    return w
+    return _parse_width(text)
 
 
 def _width(name: str, style: str, width: float | None) -> float:
