@@ -24,7 +24,7 @@ from ..encoders import get_encoder
 from ..errors import LSMError
 from ..evaluation.options import EvalOptions
 from ..io import write_map
-from ..io.atomic import write_text_atomic
+from ..io.atomic import check_target, write_text_atomic
 from ..latent_map import LatentMap, MapMeta
 from ..progress import Progress, scaled, tick
 from .catalogue import STYLES, all_captions
@@ -136,10 +136,7 @@ def generate_samples(out_dir: str | Path, *, houses: int = 6, cell_sizes: Sequen
     if not isinstance(houses, (int, np.integer)) or houses < 1 or houses > 100:
         raise LSMError(f"houses must be 1 to 100, got {houses}", field="houses")
     sizes = _cell_sizes(cell_sizes, cell_size)
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise LSMError("expected a directory for the sample maps", path=out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_target(out_dir, field="out", directory=True, make=True)  # one line for every unusable folder
     p = params or SimParams()
     if encoder is None:
         tick(progress, 0.0, "loading the text encoder")
