@@ -27,6 +27,7 @@ from .eval_panels import EvalPanels
 from .jobs import EventBus, Job
 from .maps import MapCatalogue
 from .panels import class_table
+from .projection import Projections
 from .session import Session, SessionManager
 
 MIRROR_S = 0.1  # a presenter's camera reaches its followers at most this long after it moved
@@ -49,6 +50,7 @@ class Services:
                                       max_loaded=max_loaded, on_change=self._status_changed)
         self.export_dir = Path(export_dir) if export_dir else Path.cwd() / "exports"
         self.eval = EvalPanels(self.catalogue, self.bus, eval_dir=eval_dir, options=eval_options)
+        self.projections = Projections(self.catalogue)  # the projector's cache, shared by every tab
         self._class_jobs: OrderedDict[tuple, Job] = OrderedDict()
         self._lock = threading.Lock()
         self._relays: dict[str, _CameraRelay] = {}

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import threading
 import time
-import weakref
 from collections import OrderedDict
 from typing import Any, Sequence
 
@@ -76,19 +75,6 @@ class Projections:
                 while len(self._cache) > self.max_entries:
                     self._cache.popitem(last=False)
         return p, False
-
-
-_REGISTRY: "weakref.WeakKeyDictionary[MapCatalogue, Projections]" = weakref.WeakKeyDictionary()
-_REGISTRY_LOCK = threading.Lock()
-
-
-def projections_of(catalogue: MapCatalogue) -> Projections:
-    """The one :class:`Projections` of a catalogue (made on first use, gone with the catalogue)."""
-    with _REGISTRY_LOCK:
-        p = _REGISTRY.get(catalogue)
-        if p is None:
-            p = _REGISTRY[catalogue] = Projections(catalogue)
-        return p
 
 
 def check_request(method: str, seed: int, size: int) -> None:
@@ -253,5 +239,5 @@ def row_selection(m: LatentMap, rows: np.ndarray, *, map_ids: Sequence[str], nam
     return clean(out)
 
 
-__all__ = ["MAX_SIZE", "Projections", "describe", "locate", "projections_of", "region_rows", "row_selection",
+__all__ = ["MAX_SIZE", "Projections", "describe", "locate", "region_rows", "row_selection",
            "scores", "select", "view"]

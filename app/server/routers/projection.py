@@ -39,24 +39,24 @@ class ProjectionSelectionRequest(BaseModel):
 @router.get("/projection", summary="The main map's voxel features projected to 2D (a seeded subsample; cached)")
 def projection(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
                size: Size = DEFAULT_SIZE) -> dict:
-    return P.view(P.projections_of(services.catalogue), session, method=method, seed=seed, size=size)
+    return P.view(services.projections, session, method=method, seed=seed, size=size)
 
 
 @router.get("/projection/scores", summary="The current query's cosine scores and mask on the projection's subsample")
 def projection_scores(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
                       size: Size = DEFAULT_SIZE) -> dict:
-    return P.scores(P.projections_of(services.catalogue), session, method=method, seed=seed, size=size)
+    return P.scores(services.projections, session, method=method, seed=seed, size=size)
 
 
 @router.get("/projection/point", summary="Where one voxel of the main map (e.g. the picked one) lies in the projection")
 def projection_point(session: ShownDep, services: ServicesDep, map_id: str, row: Annotated[int, Query(ge=0)],
                      method: Method = "pca", seed: Seed = 0, size: Size = DEFAULT_SIZE) -> dict:
-    return P.locate(P.projections_of(services.catalogue), session, map_id, row, method=method, seed=seed, size=size)
+    return P.locate(services.projections, session, map_id, row, method=method, seed=seed, size=size)
 
 
 @router.post("/projection/selection",
              summary="Select the voxels in a region of the projection (or by row): drawn in the selection colour in 3D")
 def projection_selection(req: ProjectionSelectionRequest, session: MutableDep, services: ServicesDep) -> dict:
-    return P.select(P.projections_of(services.catalogue), session,
+    return P.select(services.projections, session,
                     polygon=[list(v) for v in req.polygon] if req.polygon is not None else None, rows=req.rows,
                     every_voxel=req.every_voxel, method=req.method, seed=req.seed, size=req.size)
