@@ -187,7 +187,7 @@ class MapGeometry:
 LIGHT = np.array([-0.45, -0.6, 0.66]) / np.linalg.norm([-0.45, -0.6, 0.66])
 AMBIENT = 0.5
 SIDE_MAX = 0.9  # a side is always darker than a top
-RIM = 0.78  # a top at a drop (an empty cell beside it): the outline of walls and furniture
+CONTACT = 0.13  # darkening of a top per side neighbour one cell up (at the foot of a wall, a sofa)
 _FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.int64)
 
 
@@ -195,9 +195,10 @@ def voxel_shade(indices: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N,) float32 in (0, 1]: how lit each voxel is, from the occupancy of its grid neighbours.
 
     Tops keep their colour exactly (a voxel whose cell above is empty: floors, seats, table tops),
-    so what the view shows most is the legend's colour; a top at a drop (an empty cell beside it)
-    is darker (``RIM``: the outlines of walls and furniture, seen from above too), and so is a top
-    with occupied cells a little above it (under a table, a shelf). Other voxels are sides: a
+    so what the view shows most is the legend's colour, except where something rises beside them
+    (``CONTACT`` per occupied side neighbour one cell up: a dark band at the foot of walls and
+    furniture, which outlines them seen from straight above too) or stands a little above them
+    (under a table, a shelf). Other voxels are sides: a
     Lambert term of the sum of their exposed faces' normals under one fixed light, at most
     ``SIDE_MAX``. The viewer multiplies the colours of every colouring by it, so a house reads as
     a house in flat match colours too; the colours a scene keeps (and its PLY export) are unshaded.
@@ -221,20 +222,20 @@ def voxel_shade(indices: np.ndarray, points: np.ndarray) -> np.ndarray:
         return keys[pos] == q
 
     normal = np.zeros((n, 3))
-    side_open = np.zeros(n, bool)
+    contact = np.zeros(n)
     top_open = ~occupied(idx + [0, 0, 1])
     for f in _FACES:
         open_face = top_open if f[2] == 1 else ~occupied(idx + f)
         normal += open_face[:, None] * f
         if f[2] == 0:
-            side_open |= open_face
+            contact += occupied(idx + f + [0, 0, 1])
     length = np.linalg.norm(normal, axis=1)
     normal = normal / np.maximum(length, 1e-9)[:, None]
     side = np.minimum(AMBIENT + (1 - AMBIENT) * np.clip(normal @ LIGHT, 0.0, 1.0), SIDE_MAX)
     above = np.zeros(n)
     for dz in (2, 3, 4):  # an open top with occupied cells a little above it
         above += occupied(idx + [0, 0, dz])
-    top = np.where(side_open, RIM, 1.0) * (1.0 - 0.12 * above)
+    top = (1.0 - CONTACT * contact) * (1.0 - 0.12 * above)
     return np.clip(np.where(top_open, top, side), 0.2, 1.0).astype(np.float32)
 
 

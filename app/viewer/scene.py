@@ -21,10 +21,9 @@ next to the first (a node position, not a copy of its points), so one camera sho
 The look (:meth:`Scene.set_style`): voxels are shaded by default (each colour times the voxel's
 light from its neighbours' occupancy, :func:`~app.viewer.geometry.voxel_shade`: the colours a
 scene keeps, and the PLY export, stay unshaded), a point-size factor and a background colour.
-Measured on a 135k-voxel sample map in headless Chromium (software WebGL, machine loaded):
-shaded points draw as fast as flat ones (the same one point cloud, only its colours differ),
-while lit instanced cubes (``add_batched_meshes_simple``, 12 triangles a voxel) took far longer
-to the first picture; docs/dashboard.md has the figures.
+Shaded points rather than lit instanced cubes (``add_batched_meshes_simple``, 12 triangles a
+voxel): the shading is a per-voxel colour computed once per map, drawn by the same one point
+cloud as flat colours, so the first picture costs what it did (docs/dashboard.md).
 """
 
 from __future__ import annotations
