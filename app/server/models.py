@@ -409,8 +409,9 @@ class SelectionMap(BaseModel):
 
 
 class SelectionResponse(BaseModel):
-    screen_min: list[float]
+    screen_min: list[float] = Field(description="the screen rectangle of a box selection (empty: not one)")
     screen_max: list[float]
+    source: Optional[str] = Field(None, description="'projection' for a selection made in the embedding projector")
     n_selected: int
     maps: list[SelectionMap]
 

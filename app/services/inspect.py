@@ -74,6 +74,24 @@ def pick(clouds: Sequence[MapCloud], origin: Sequence[float], direction: Sequenc
     return None if best is None else best[1:]
 
 
+def selection_summary(m: LatentMap, sel: np.ndarray, slot: Any, d: dict[str, Any]) -> dict[str, Any]:
+    """Fill ``d`` with what the boolean ``sel`` picks out of ``m``: the count, the matches and
+    metrics inside under the slot's current query, and the label histogram (15 largest). The one
+    summary of a box selection and a projector selection."""
+    n = int(sel.sum())
+    d["n_selected"] = n
+    if slot is not None and slot.result is not None:
+        d["n_matches"] = int((slot.result.mask & sel).sum())
+        if slot.truth is not None:
+            d["metrics"] = confusion(slot.result.mask[sel], slot.truth.truth[sel], slot.truth.evaluated[sel])
+    if m.labels is not None and n:
+        ls = m.label_set
+        cnt = np.bincount(m.labels[sel].astype(np.int64), minlength=len(ls))
+        d["labels"] = [{"label": ls.names[i], "color": ls.colors[i], "count": int(cnt[i])}
+                       for i in np.argsort(-cnt) if cnt[i] > 0][:15]
+    return d
+
+
 def select(clouds: Sequence[MapCloud], slots: Sequence[Any], map_ids: Sequence[str], camera: CameraPose,
            screen_min: Sequence[float], screen_max: Sequence[float]) -> tuple[dict, list]:
     """Counts, matches, metrics inside the box and label histogram of the voxels in a screen rectangle.
@@ -87,20 +105,10 @@ def select(clouds: Sequence[MapCloud], slots: Sequence[Any], map_ids: Sequence[s
         pos = cloud.shown_positions()
         sel = np.zeros(m.n, bool)
         sel[cloud.rows] = rect_select(pos, camera, screen_min, screen_max)
-        n = int(sel.sum())
         slot = slots[cloud.slot] if cloud.slot < len(slots) else None
-        d: dict[str, Any] = {"map_id": map_ids[cloud.slot] if cloud.slot < len(map_ids) else None,
-                             "name": cloud.name, "n_selected": n}
-        if slot is not None and slot.result is not None:
-            d["n_matches"] = int((slot.result.mask & sel).sum())
-            if slot.truth is not None:
-                d["metrics"] = confusion(slot.result.mask[sel], slot.truth.truth[sel], slot.truth.evaluated[sel])
-        if m.labels is not None and n:
-            ls = m.label_set
-            cnt = np.bincount(m.labels[sel].astype(np.int64), minlength=len(ls))
-            d["labels"] = [{"label": ls.names[i], "color": ls.colors[i], "count": int(cnt[i])}
-                           for i in np.argsort(-cnt) if cnt[i] > 0][:15]
-        if n:
+        d = selection_summary(m, sel, slot, {"map_id": map_ids[cloud.slot] if cloud.slot < len(map_ids) else None,
+                                             "name": cloud.name})
+        if d["n_selected"]:
             p = m.positions[sel] + cloud.offset
             boxes.append((p.min(axis=0) - m.cell_size / 2, p.max(axis=0) + m.cell_size / 2))
         out["maps"].append(d)

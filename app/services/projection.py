@@ -32,7 +32,7 @@ from backend.latent_map import LatentMap
 from backend.projection import DEFAULT_SIZE, METHODS, Projection, available_methods, inside_polygon, project, subsample
 
 from .maps import MapCatalogue
-from .panels import confusion
+from .inspect import selection_summary
 
 MAX_SIZE = 100_000  # largest subsample a request may ask for (the page draws every point)
 MAX_VERTICES = 1000  # vertices of a selection polygon
@@ -222,18 +222,7 @@ def row_selection(m: LatentMap, rows: np.ndarray, *, map_ids: Sequence[str], nam
         if k == slot:
             sel = np.zeros(m.n, bool)
             sel[rows] = True
-            n = int(sel.sum())
-            d["n_selected"] = n
-            sr = slots[k] if k < len(slots) else None
-            if sr is not None and sr.result is not None:
-                d["n_matches"] = int((sr.result.mask & sel).sum())
-                if sr.truth is not None:
-                    d["metrics"] = confusion(sr.result.mask[sel], sr.truth.truth[sel], sr.truth.evaluated[sel])
-            if m.labels is not None and n:
-                ls = m.label_set
-                cnt = np.bincount(m.labels[sel].astype(np.int64), minlength=len(ls))
-                d["labels"] = [{"label": ls.names[i], "color": ls.colors[i], "count": int(cnt[i])}
-                               for i in np.argsort(-cnt) if cnt[i] > 0][:15]
+            selection_summary(m, sel, slots[k] if k < len(slots) else None, d)
         out["maps"].append(d)
     out["n_selected"] = sum(d["n_selected"] for d in out["maps"])
     return clean(out)

@@ -23,7 +23,8 @@ export function renderSelection(s) {
   const el = $("#selection-info");
   if (!s) { el.classList.add("hidden"); return; }
   el.classList.remove("hidden");
-  let html = `<span><span class="k">box selection</span> <b>${fmtInt(s.n_selected)}</b> voxels</span>`;
+  const what = s.source === "projection" ? "projector selection" : "box selection";
+  let html = `<span><span class="k">${what}</span> <b>${fmtInt(s.n_selected)}</b> voxels</span>`;
   for (const m of s.maps) {
     if (s.maps.length > 1) html += `<span class="k">${esc(m.name)}:</span> <b>${fmtInt(m.n_selected)}</b>`;
     if (m.n_matches != null) html += `<span title="selected voxels in the query mask"><span class="k">matches</span> <b>${fmtInt(m.n_matches)}</b></span>`;
