@@ -125,7 +125,15 @@ class Session:
         """Show the session's maps in its scene if nothing is shown yet (a new tab)."""
         with self.lock:
             if self._shown is None:
-                self._show(self.main_id, self.compare_id, rerun=True)
+                try:
+                    self._show(self.main_id, self.compare_id, rerun=True)
+                except LSMError:
+                    # the map this tab was made with turned out unreadable (found while the catalogue warmed
+                    # up): fall back to the first readable one instead of staying stuck on it
+                    first = self.catalogue.first_id
+                    if first == self.main_id and self.compare_id is None:
+                        raise
+                    self._show(first, None, rerun=True)
 
     def show(self, main_id: str, compare_id: str | None = None) -> dict:
         """Show ``main_id`` (and ``compare_id`` beside it); re-run the current query on them."""
