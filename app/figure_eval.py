@@ -190,6 +190,18 @@ def table_one_rows(summary: Sequence[Mapping]) -> tuple[list[str], list[tuple[st
     return modes, groups, values
 
 
+def _cells(values: dict, g, modes, best: dict, *, missing: str, bold: str) -> list[str]:
+    """The cells of group ``g``'s row of Table I, 3 decimals, ``bold`` (a format with one ``{}``)
+    around the best of each column, ``missing`` where a value is NaN (LaTeX and Markdown alike)."""
+    cells = []
+    for m in modes:
+        for k, _ in TABLE_METRICS:
+            v = values[g].get((m, k), math.nan)
+            s = f"{v:.3f}" if math.isfinite(v) else missing
+            cells.append(bold.format(s) if g in best[(m, k)] else s)
+    return cells
+
+
 def _best(values: dict, groups, col) -> set:
     """The groups holding the best (highest, at the printed 3 decimals) value of a column."""
     vals = {g: round(values[g].get(col, math.nan), 3) for g in groups}
@@ -219,12 +231,7 @@ def table_one_tex(summary: Sequence[Mapping], *, simulated: bool = False) -> str
         f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
         f" &  & {head1} \\\\", rules, f"Method & Encoder & {head2} \\\\", "\\midrule"]
     for g in groups:
-        cells = []
-        for m in modes:
-            for k, _ in TABLE_METRICS:
-                v = values[g].get((m, k), math.nan)
-                s = f"{v:.3f}" if math.isfinite(v) else "--"
-                cells.append(f"\\textbf{{{s}}}" if g in best[(m, k)] else s)
+        cells = _cells(values, g, modes, best, missing="--", bold="\\textbf{{{}}}")
         lines.append(f"{tex_escape(g[0])} & {tex_escape(g[1])} & " + " & ".join(cells) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}", "\\end{table}", ""]
     return "\n".join(lines)
@@ -247,13 +254,9 @@ def table_one_md(summary: Sequence[Mapping], *, simulated: bool = False) -> str:
     modes, groups, values = table_one_rows(summary)
     head = ["method", "encoder"] + [f"{m} {label}" for m in modes for _, label in TABLE_METRICS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    best = {(m, k): _best(values, groups, (m, k)) for m in modes for k, _ in TABLE_METRICS}
     for g in groups:
-        cells = []
-        for m in modes:
-            for k, _ in TABLE_METRICS:
-                v = values[g].get((m, k), math.nan)
-                s = f"{v:.3f}" if math.isfinite(v) else "n/a"
-                cells.append(f"**{s}**" if g in _best(values, groups, (m, k)) else s)
+        cells = _cells(values, g, modes, best, missing="n/a", bold="**{}**")
         lines.append("| " + " | ".join([g[0], g[1]] + cells) + " |")
     note = ("Macro means over (map, query) rows with a non-empty ground truth; best value per column in bold."
             + (" " + SIM_CAPTION if simulated else ""))
