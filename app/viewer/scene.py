@@ -23,7 +23,8 @@ light from its neighbours' occupancy, :func:`~app.viewer.geometry.voxel_shade`: 
 scene keeps, and the PLY export, stay unshaded), a point-size factor and a background colour.
 Shaded points rather than lit instanced cubes (``add_batched_meshes_simple``, 12 triangles a
 voxel): the shading is a per-voxel colour computed once per map, drawn by the same one point
-cloud as flat colours, so the first picture costs what it did (docs/dashboard.md).
+cloud as flat colours, so the first picture costs what it did: 3.5 s against 49 s for the cubes
+at 135k voxels in headless Chromium's software WebGL (docs/dashboard.md).
 """
 
 from __future__ import annotations
