@@ -249,8 +249,8 @@ def test_viewer_clients_tied_to_their_session(dash):
             (ca,), (cb,) = dash.viewer.clients_of(sid_of(a)), dash.viewer.clients_of(sid_of(b))
             assert dash.viewer.client_session(ca.client_id) == sid_of(a) != dash.viewer.client_session(cb.client_id)
             assert a.get("/api/session").json()["viewer_clients"] == 1
-            col_a = session_of(dash, a).scene.clouds[0].colors.tobytes()
-            col_b = session_of(dash, b).scene.clouds[0].colors.tobytes()
+            col_a = session_of(dash, a).scene.clouds[0].shown_shaded_colors().tobytes()
+            col_b = session_of(dash, b).scene.clouds[0].shown_shaded_colors().tobytes()
             assert col_a != col_b
             wait_until(lambda: va.has_bytes(col_a) and vb.has_bytes(col_b), what="each client's colours")
             assert not va.has_bytes(col_b) and not vb.has_bytes(col_a)
@@ -263,7 +263,7 @@ def test_viewer_clients_tied_to_their_session(dash):
             # a recolour reaches only its own session's client
             n_b = len(vb.raw())
             a.post("/api/colour", json={"colour_by": "gt"})
-            gt_a = session_of(dash, a).scene.clouds[0].colors.tobytes()
+            gt_a = session_of(dash, a).scene.clouds[0].shown_shaded_colors().tobytes()
             wait_until(lambda: va.has_bytes(gt_a), what="the recolour")
             time.sleep(0.3)
             assert not any(gt_a in raw for raw in vb.raw()[n_b:])
@@ -284,7 +284,7 @@ def test_viewer_clients_tied_to_their_session(dash):
             # stop following: B's client shows B's own scene again
             n_b = len(vb.raw())
             b.post("/api/session/follow", json={"presenter": None})
-            col_b_now = session_of(dash, b).scene.clouds[0].colors.tobytes()
+            col_b_now = session_of(dash, b).scene.clouds[0].shown_shaded_colors().tobytes()
             wait_until(lambda: any(col_b_now in raw for raw in vb.raw()[n_b:]), what="the follower's own scene")
             # a dropped session's nodes leave its clients
             n_a = len(va.raw())
@@ -837,6 +837,7 @@ def test_exports(client, dash, maps):
         err(client.post("/api/export", json={"kind": "csv", "name": bad}), 400, "name")
         err(client.get("/api/export/metrics.csv", params={"name": bad}), 400, "name")
     err(client.post("/api/export", json={"kind": "exe"}), 422, "kind")
-    # no browser shows this tab's 3D view: the render cannot be made, and says why
-    err(client.get("/api/export/view.png"), 409, contains="browser")
+    # the 3D view's PNG is drawn on the server: no browser needs to show this tab (issue 10 §2)
+    r = client.get("/api/export/view.png", params={"width": 320, "height": 200})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png" and r.content[:8] == b"\x89PNG\r\n\x1a\n"
     err(client.get("/api/export/view.png?width=10"), 422, "width")

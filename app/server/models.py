@@ -433,6 +433,8 @@ class ExportRequest(BaseModel):
     width: Optional[int] = Field(None, ge=64, le=4096)
     height: Optional[int] = Field(None, ge=64, le=4096)
     overwrite: bool = Field(False, description="replace a file of the same name (otherwise 409)")
+    scale: Literal[1, 2, 4] = Field(1, description="PNG: pixels per view pixel")
+    transparent: bool = Field(False, description="PNG: alpha 0 where no voxel is drawn")
 
 
 class ExportResponse(BaseModel):

@@ -18,7 +18,7 @@ from app.viewer import Viewer
 from .main import create_app
 from .security import MAX_BODY, TOKEN_RE, WILDCARD, DeadlineH11Protocol, is_loopback, new_token
 
-WS_MAX_SIZE = 64 * 1024 * 1024  # viser render responses travel browser -> server over the socket
+WS_MAX_SIZE = 8 * 1024 * 1024  # what a browser may send in one websocket message (camera, clicks: small; the 3D PNG is drawn on the server)
 
 
 def port_free(host: str, port: int) -> bool:

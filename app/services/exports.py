@@ -284,7 +284,7 @@ def build(session: Session, kind: str, *, width: int | None = None, height: int 
     raise LSMError(f"unknown export kind {kind!r}; expected one of {', '.join(KINDS)}", field="kind")
 
 
-def save(folder: Path, stem: str, kind: str, data: bytes, *, overwrite: bool = True) -> Path:
+def save(folder: Path, stem: str, kind: str, data: bytes, *, overwrite: bool = False) -> Path:
     """Write ``data`` as ``<folder>/<stem>.<kind>`` atomically; the name cannot leave the folder.
 
     ``overwrite=False``: refuse (LSMError, 409) if the file exists, decided by the publishing

@@ -154,17 +154,6 @@ class Services:
         v = self.require_viewer()
         return v.latest_camera(self.clients_of(s.id)) or v.latest_camera(self.sessions.audience(s.id))
 
-    def render(self, s: Session, *, width: int | None = None, height: int | None = None):
-        """RGBA render of the 3D view of ``s``, by the browser tab that looked at it last."""
-        v = self.require_viewer()
-        client = v.latest_client(self.clients_of(s.id))
-        if client is None:
-            raise LSMError("no browser is showing this tab's 3D view; open the dashboard first", status=409)
-        try:
-            return v.render(client, width=width, height=height)
-        except (RuntimeError, TimeoutError) as e:
-            raise LSMError(f"could not render the 3D view: {e}", status=409) from None
-
     def _on_connect(self, sid: str | None, client: Any) -> None:
         if sid is None:
             return  # the plain /viewer/: no session, nothing shown

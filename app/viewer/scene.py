@@ -846,24 +846,6 @@ class Viewer:
             cams = [self._cameras[i] for i in ids if i in self._cameras]
         return max(cams, key=lambda p: p.timestamp) if cams else None
 
-    def latest_client(self, clients: Iterable[Any]) -> Any | None:
-        """The client among ``clients`` whose camera moved last (the one a user looks at)."""
-        with self._lock:
-            ranked = [(self._cameras[c.client_id].timestamp, k, c) for k, c in enumerate(clients)
-                      if c.client_id in self._cameras]
-        return max(ranked, key=lambda t: t[:2])[2] if ranked else None
-
-    def render(self, client: Any, *, width: int | None = None, height: int | None = None,
-               timeout: float = 20.0) -> np.ndarray:
-        """Ask a browser client to render its current camera: (H, W, 4) uint8 RGBA."""
-        cam = self.camera_of(client.client_id)
-        w = int(width or (cam.width if cam else 0) or 800)
-        h = int(height or (cam.height if cam else 0) or 600)
-        img = client.get_render(h, w, transport_format="png", timeout=timeout)
-        if img.ndim == 3 and img.shape[2] == 3:
-            img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
-        return img
-
     def stop(self) -> None:
         if self._stopped:
             return

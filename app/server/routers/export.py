@@ -9,7 +9,6 @@ from __future__ import annotations
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
-from backend.errors import LSMError
 
 from app.services import exports
 
@@ -60,10 +59,7 @@ def metrics_json(session: SessionDep, shown: ShownDep, services: ServicesDep, na
 @router.post("", response_model=M.ExportResponse, summary="Write an export into the server's export folder")
 def save(req: M.ExportRequest, session: SessionDep, shown: ShownDep, services: ServicesDep):
     stem = exports.export_stem(shown, req.name)
-    name = f"{stem}.{req.kind}"
-    if not req.overwrite and (services.export_dir / name).exists():  # never replace a file silently
-        raise LSMError(f"{name} already exists in the export folder; choose another name or pass overwrite: true",
-                       field="name", status=409)
-    data = _build(shown, req.kind, req.width, req.height)
-    target = exports.save(services.export_dir, stem, req.kind, data)
+    data = _build(shown, req.kind, req.width, req.height, req.scale, req.transparent)
+    # never replace a file silently: without overwrite the publishing os.link itself refuses (409), no race
+    target = exports.save(services.export_dir, stem, req.kind, data, overwrite=req.overwrite)
     return {"kind": req.kind, "path": str(target), "bytes": len(data)}
