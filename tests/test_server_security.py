@@ -255,21 +255,31 @@ def _serve(args, env_extra):
     return p, port
 
 
+def _wait_answering(p, port: int, token_of) -> str | None:
+    """Poll /api/status with the token ``token_of()`` gives (None: not there yet) until the server
+    answers 200 (then the token) or 120 s pass or the server exits (then None)."""
+    t0 = time.time()
+    while time.time() - t0 < 120 and p.poll() is None:
+        time.sleep(0.3)
+        token = token_of()
+        if token is None:
+            continue
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=2,
+                         headers={"Authorization": f"token {token}"}).status_code == 200:
+                return token
+        except httpx.HTTPError:
+            pass
+    return None
+
+
 def test_serve_token_from_the_environment(tmp_path, maps):
     import signal
 
     p, port = _serve([str(maps[0]), "--host", "127.0.0.1", "--export-dir", str(tmp_path)],
                      {"LSM_INSPECTOR_TOKEN": TOKEN})
     try:
-        t0, ok = time.time(), False
-        while time.time() - t0 < 120 and p.poll() is None and not ok:
-            time.sleep(0.3)
-            try:
-                ok = httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=2,
-                               headers={"Authorization": f"token {TOKEN}"}).status_code == 200
-            except httpx.HTTPError:
-                pass
-        assert ok, "dashboard never answered"
+        assert _wait_answering(p, port, lambda: TOKEN), "dashboard never answered"
         json_err(httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5), 401, "token")
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=60)
@@ -282,33 +292,14 @@ def test_serve_token_from_the_environment(tmp_path, maps):
 def test_serve_on_all_interfaces_generates_a_token(tmp_path, maps):
     """`lsm serve --host 0.0.0.0`: a token is generated, kept 0600, printed with the URL and what is exposed."""
     import signal
-    import socket
-    import subprocess
-    import sys
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     cache = tmp_path / "cache"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "XDG_CACHE_HOME": str(cache)}
-    p = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", str(maps[0]), "--host", "0.0.0.0", "--port",
-                          str(port), "--export-dir", str(tmp_path / "exports")],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    p, port = _serve([str(maps[0]), "--host", "0.0.0.0", "--export-dir", str(tmp_path / "exports")],
+                     {"XDG_CACHE_HOME": str(cache)})
     token_path = cache / "lsm-inspector" / "token"
     try:
-        t0 = time.time()
-        ready = False
-        while time.time() - t0 < 120 and p.poll() is None and not ready:
-            time.sleep(0.3)
-            if not token_path.exists():
-                continue
-            token = token_path.read_text().strip()
-            try:
-                ready = httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=2,
-                                  headers={"Authorization": f"token {token}"}).status_code == 200
-            except httpx.HTTPError:
-                pass
-        assert ready, "dashboard never answered"
+        token = _wait_answering(p, port, lambda: token_path.read_text().strip() if token_path.exists() else None)
+        assert token, "dashboard never answered"
         assert stat.S_IMODE(token_path.stat().st_mode) == 0o600 and len(token) >= 32
         json_err(httpx.get(f"http://127.0.0.1:{port}/api/status", timeout=5), 401, "token")
         json_err(httpx.get(f"http://127.0.0.1:{port}/", timeout=5, headers={"Host": f"rebind.example:{port}"}),
