@@ -137,12 +137,18 @@ def hostile_external_storage(path: Path, name: str, target: Path | str = "/etc/p
     return path
 
 
+def _beside(path: Path, suffix: str, data: np.ndarray) -> Path:
+    """Another HDF5 file next to ``path`` holding ``data`` as dataset ``x`` (what a link points at)."""
+    other = path.with_name(path.name + suffix)
+    with h5py.File(other, "w") as o:
+        o.create_dataset("x", data=data)
+    return other
+
+
 def hostile_external_link(path: Path, name: str) -> Path:
     """``name`` as an external link to a dataset of another file (written next to ``path``)."""
     h, ref = _replace(path, name)
-    other = path.with_name(path.name + ".other.h5")
-    with h5py.File(other, "w") as o:
-        o.create_dataset("x", data=ref)
+    other = _beside(path, ".other.h5", ref)
     with h:
         h[name] = h5py.ExternalLink(str(other), "/x")
     return path
@@ -160,9 +166,7 @@ def hostile_soft_link(path: Path, name: str) -> Path:
 def hostile_virtual(path: Path, name: str) -> Path:
     """``name`` as a virtual dataset mapping a dataset of another file."""
     h, ref = _replace(path, name)
-    other = path.with_name(path.name + ".source.h5")
-    with h5py.File(other, "w") as o:
-        o.create_dataset("x", data=ref)
+    other = _beside(path, ".source.h5", ref)
     layout = h5py.VirtualLayout(shape=ref.shape, dtype=ref.dtype)
     layout[...] = h5py.VirtualSource(str(other), "x", shape=ref.shape)
     with h:
