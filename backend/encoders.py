@@ -18,7 +18,6 @@ import hashlib
 import io
 import math
 import os
-import stat
 import threading
 import zipfile
 import zlib
@@ -29,6 +28,7 @@ from typing import Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from .errors import LSMError
+from .files import regular_file
 from .labels import get_templates, readable
 from .limits import check_budget
 
@@ -266,16 +266,8 @@ def _check_member(zf: zipfile.ZipFile, name: str, path: Path) -> None:
 
 def read_table_file(file: str) -> tuple[Path, bytes]:
     """(resolved path, bytes) of an embedding table; a regular file only (checked before opening)."""
-    path = Path(file).expanduser()
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise LSMError("no such embedding table", path=path, field="encoder") from None
-    except OSError as e:
-        raise LSMError(f"cannot be read ({e.strerror or e})", path=path, field="encoder") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise LSMError("is not a regular file (a directory, FIFO or device); expected an .npz table",
-                       path=path, field="encoder")
+    path = regular_file(Path(file).expanduser(), field="encoder", missing="no such embedding table",
+                        expected="an .npz table")
     try:
         return path.resolve(), path.read_bytes()
     except OSError as e:

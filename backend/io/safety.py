@@ -17,44 +17,18 @@ Each refusal is one :class:`LSMError` line naming the file and the field.
 from __future__ import annotations
 
 import os
-import stat
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from ..errors import LSMError
+from ..files import regular_file  # noqa: F401  (re-exported)
 from ..limits import DEFAULT_BUDGET, _gib, check_budget, memory_budget  # noqa: F401  (re-exported)
 
 __all__ = ["regular_file", "memory_budget", "check_budget", "stored_dataset", "native_dtype", "DEFAULT_BUDGET"]
 
 _LAYOUTS = {h5py.h5d.CONTIGUOUS: "contiguous", h5py.h5d.CHUNKED: "chunked", h5py.h5d.COMPACT: "compact"}
-
-
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
-                       (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device")):
-        if test(mode):
-            return name
-    return "not a regular file"
-
-
-def regular_file(path: str | Path, *, field: str | None = None, missing: str = "no such file") -> Path:
-    """``path`` as a Path if it names a regular file (symlinks to one are followed); else LSMError.
-
-    Checked with ``os.stat`` before anything opens the file, so a FIFO or device is never opened.
-    """
-    path = Path(path)
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise LSMError(missing, path=path, field=field) from None
-    except OSError as e:
-        raise LSMError(f"cannot be read ({e.strerror or e})", path=path, field=field) from None
-    if not stat.S_ISREG(st.st_mode):
-        raise LSMError(f"is {_kind(st.st_mode)}; expected a regular file", path=path, field=field)
-    return path
 
 
 def _declared_bytes(ds: h5py.Dataset) -> int:
