@@ -277,6 +277,22 @@ def test_export_save_without_overwrite_is_atomic(tmp_path):
     assert len(results) == 1 and (tmp_path / "many.json").read_bytes() == f"{results[0]}\n".encode()
 
 
+def test_no_hardlink_publish_is_an_atomic_noreplace_rename(tmp_path):
+    """The path for file systems without hard links: renameat2(RENAME_NOREPLACE) publishes the
+    temporary file whole or refuses an existing target (never an empty placeholder under the name)."""
+    from backend.io.atomic import _rename_noreplace
+
+    tmp, target = tmp_path / ".t.tmp", tmp_path / "t.csv"
+    tmp.write_bytes(b"whole\n")
+    if not _rename_noreplace(tmp, target, field=None):
+        pytest.skip("renameat2(RENAME_NOREPLACE) is not supported here")
+    assert target.read_bytes() == b"whole\n" and not tmp.exists()
+    tmp.write_bytes(b"late\n")
+    with pytest.raises(LSMError, match="already exists") as e:
+        _rename_noreplace(tmp, target, field="--out")
+    assert e.value.status == 409 and target.read_bytes() == b"whole\n"
+
+
 # ------------------------------------------------------------------------------ stale temporaries
 def test_stale_temps_of_the_same_target_are_removed(tmp_path):
     gone, live = dead_pid(), os.getppid()

@@ -12,7 +12,7 @@ eval results), so the rules live once:
   pid is no longer alive. They start with a dot and end in ``.tmp`` (or the writer's own suffix after
   it), so no reader or catalogue of ``*.lsm.h5`` files picks one up as a result;
 - ``no_clobber=True`` publishes with ``os.link`` (fails if the target exists: 409), never a check
-  then a write;
+  then a write; on a file system without hard links with ``renameat2(RENAME_NOREPLACE)``;
 - per-user caches live in :func:`user_cache_dir`, in folders only the user can write
   (:func:`private_dir`), never in a predictable shared temporary path.
 """
@@ -20,10 +20,12 @@ eval results), so the rules live once:
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import os
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -159,6 +161,32 @@ def make_temp(target: str | Path, suffix: str = "", *, directory: bool = False, 
         raise LSMError(f"cannot write in its folder ({_why(e)})", path=target, field=field) from None
 
 
+_RENAME_NOREPLACE = 1  # linux/fs.h
+
+
+def _rename_noreplace(tmp: Path, target: Path, *, field: str | None) -> bool:
+    """Rename ``tmp`` onto ``target`` only if ``target`` does not exist, atomically (Linux
+    ``renameat2(RENAME_NOREPLACE)``, for file systems without hard links): True when done, False
+    where the call or the flag is not supported (then the caller falls back)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd = -100
+    if fn(at_fdcwd, os.fsencode(tmp), at_fdcwd, os.fsencode(target), _RENAME_NOREPLACE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err == errno.EEXIST:
+        raise LSMError("already exists; choose another name or allow overwriting", path=target.name,
+                       field=field, status=409)
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(target))
+
+
 def _publish(tmp: Path, target: Path, *, no_clobber: bool, field: str | None) -> None:
     if not no_clobber:
         os.replace(tmp, target)
@@ -171,7 +199,9 @@ def _publish(tmp: Path, target: Path, *, no_clobber: bool, field: str | None) ->
     except OSError as e:
         if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
             raise
-        try:  # a file system without hard links: reserve the name exclusively, then replace it
+        if _rename_noreplace(tmp, target, field=field):
+            return
+        try:  # neither hard links nor renameat2: reserve the name exclusively (briefly empty), then replace it
             os.close(os.open(target, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         except FileExistsError:
             raise LSMError("already exists; choose another name or allow overwriting", path=target.name,
