@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import h5py
 import numpy as np
@@ -59,32 +60,91 @@ class MapHeader:
 
 def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> Path:
     """Write ``m`` to ``path`` atomically (temporary name, then rename). Returns the path."""
+    step = max(1, (64 << 20) // max(1, m.features.shape[1] * m.features.itemsize))
+    return write_map_chunks(path, indices=m.indices, features=(m.features[s:s + step] for s in range(0, m.n, step)),
+                            dim=m.dim, dtype=m.features.dtype, cell_size=m.cell_size, origin=m.origin, meta=m.meta,
+                            labels=m.labels, instances=m.instances, rgb=m.rgb, weights=m.weights, progress=progress)
+
+
+def write_map_chunks(path: str | Path, *, indices: np.ndarray, features: Iterable[np.ndarray], dim: int, dtype,
+                     cell_size: float, origin=(0.0, 0.0, 0.0), meta: MapMeta | None = None,
+                     labels: np.ndarray | None = None, instances: np.ndarray | None = None,
+                     rgb: np.ndarray | None = None, weights: np.ndarray | None = None,
+                     progress: Progress = None) -> Path:
+    """Write a map whose features arrive as row blocks, in row order (the generator of a 7 GB map
+    never holds its matrix): the same file as :func:`write_map` of the assembled map.
+
+    Each block is checked as it arrives (shape (k, ``dim``), finite; at least one non-zero row in
+    all), the per-voxel arrays as the reader checks them (unique indices, label ids in the label
+    set, the frame); anything wrong is an :class:`LSMError` and nothing is published. The label
+    counts are stored as the ``label_counts`` attribute, so describing the map never reads a dataset.
+    """
     path = Path(path)
+    meta = meta or MapMeta()
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float16, np.float32) or int(dim) < 1:
+        raise LSMError(f"expected float16/float32 (N, D >= 1), got {dtype} D={dim}", path=path, field="features")
+    indices = np.asarray(indices)
+    if indices.ndim != 2 or indices.shape[1] != 3 or indices.dtype.kind not in "iu" or len(indices) == 0:
+        raise LSMError(f"expected a non-empty integer array (N, 3), got {indices.dtype} {indices.shape}",
+                       path=path, field="indices")
+    n = len(indices)
+    check_frame(origin, cell_size, path=path)
+    srt = indices[np.lexsort(indices.T[::-1])]
+    if np.any(np.all(srt[1:] == srt[:-1], axis=1)):
+        raise LSMError("duplicate voxel indices (every occupied voxel must appear once)", path=path, field="indices")
+    arrays = {}
+    for name, dt in OPTIONAL.items():
+        v = {"labels": labels, "instances": instances, "rgb": rgb, "weights": weights}[name]
+        if v is not None:
+            v = np.asarray(v)
+            if v.shape != (n, *SHAPES[name]):
+                raise LSMError(f"expected shape {(n, *SHAPES[name])}, got {v.shape}", path=path, field=name)
+            arrays[name] = v.astype(dt, copy=False)
+    counts = None
+    if "labels" in arrays:
+        try:
+            counts = get_label_set(meta.label_set).counts(arrays["labels"])
+        except LSMError as e:
+            raise LSMError(e.detail, path=path, field=e.field) from None
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", libver="latest") as h:
             a = h.attrs
             a["format"] = FORMAT
             a["format_version"] = FORMAT_VERSION
-            a["cell_size"] = float(m.cell_size)
-            a["origin"] = np.asarray(m.origin, dtype=np.float64)
-            a["method"] = m.meta.method
-            a["encoder"] = m.meta.encoder
-            a["label_set"] = m.meta.label_set
-            a["scene"] = m.meta.scene
-            a["sources"] = json.dumps(list(m.meta.sources))
-            a["simulated"] = bool(m.meta.simulated)
-            a["extra"] = json.dumps(clean(m.meta.extra), sort_keys=True)  # numpy values and NaN allowed
+            a["cell_size"] = float(cell_size)
+            a["origin"] = np.asarray(origin, dtype=np.float64)
+            a["method"] = meta.method
+            a["encoder"] = meta.encoder
+            a["label_set"] = meta.label_set
+            a["scene"] = meta.scene
+            a["sources"] = json.dumps(list(meta.sources))
+            a["simulated"] = bool(meta.simulated)
+            a["extra"] = json.dumps(clean(meta.extra), sort_keys=True)  # numpy values and NaN allowed
             a["created_by"] = f"lsm-inspector {__version__}"
-            h.create_dataset("indices", data=m.indices.astype(np.int32))
-            f = h.create_dataset("features", shape=m.features.shape, dtype=m.features.dtype)
-            step = max(1, (64 << 20) // max(1, m.features.shape[1] * m.features.itemsize))
-            for s in range(0, m.n, step):
-                f[s:s + step] = m.features[s:s + step]
-                tick(progress, (s + step) / m.n, "writing features")
-            for name, dt in OPTIONAL.items():
-                v = getattr(m, name)
-                if v is not None:
-                    h.create_dataset(name, data=np.asarray(v, dtype=dt))
+            if counts is not None:
+                a["label_counts"] = json.dumps(counts)
+            h.create_dataset("indices", data=indices.astype(np.int32))
+            f = h.create_dataset("features", shape=(n, int(dim)), dtype=dtype)
+            s, nonzero = 0, False
+            for block in features:
+                block = np.asarray(block)
+                k = len(block)
+                if block.ndim != 2 or block.shape[1] != dim or s + k > n:
+                    raise LSMError(f"feature block of shape {block.shape} at row {s} does not fit (N={n}, D={dim})",
+                                   path=path, field="features")
+                if not np.all(np.isfinite(block)):
+                    raise LSMError(f"contains NaN or Inf (rows {s}..{s + k - 1})", path=path, field="features")
+                nonzero = nonzero or bool(np.any(block))
+                f[s:s + k] = block.astype(dtype, copy=False)
+                s += k
+                tick(progress, s / n, "writing features")
+            if s != n:
+                raise LSMError(f"feature blocks gave {s} rows, expected N={n}", path=path, field="features")
+            if not nonzero:
+                raise LSMError("every feature vector is zero; nothing can be queried", path=path, field="features")
+            for name, v in arrays.items():
+                h.create_dataset(name, data=v)
     return path
 
 
