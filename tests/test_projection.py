@@ -129,6 +129,18 @@ def test_projection_api(dash, maps):
         sofa = m.labels[p["rows"]] == m.label_set.id_of("sofa")
         assert np.mean(np.array(s["scores"])[sofa]) > np.mean(np.array(s["scores"])[~sofa]) + 0.1
         assert sum(s["match"]) == s["n_matches"] > 0
+        # the subsample's own product gives the session's cosine on those rows
+        slot = dash.services.sessions.peek(c.headers["X-LSM-Session"]).slots[0]
+        assert np.allclose(s["scores"], slot.cosine(m)[p["rows"]], atol=2e-4)
+        assert s["match"] == slot.result.mask[p["rows"]].astype(int).tolist()
+
+        # every voxel's place, as float32 bytes in row order (the page marks a pick from them)
+        assert p["coordinates"] is True
+        r = c.get("/api/projection/coordinates")
+        assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+        xy = np.frombuffer(r.content, "<f4").reshape(-1, 2)
+        assert xy.shape == (m.n, 2) and r.headers["x-lsm-voxels"] == str(m.n) and r.headers["x-lsm-map"] == p["map_id"]
+        assert np.allclose(xy[p["rows"]], np.c_[p["x"], p["y"]], atol=2e-4)
 
         # a voxel's place: the same as its point in the subsample
         row = p["rows"][123]
@@ -195,12 +207,27 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     camera_preset(page, "top")
     before = near(view_pixels(page), C.SELECTION, tol=25)
 
-    # colour by the query's score: only the scores are fetched, the panel redraws
-    seq = page.get_attribute("#projection-card", "data-seq")
+    card = lambda k: page.get_attribute("#projection-card", k)  # noqa: E731
+    assert card("data-path") == "react" and card("data-requests") == "1"  # the first draw: one request
+    # then every voxel's place arrives once (for the pick mark below)
+    page.wait_for_function("document.querySelector('#projection-card').dataset.coordinates", timeout=30_000)
+    n_voxels = call(dash, page, "GET", "/api/projection").json()["n_voxels"]
+    assert card("data-coordinates") == f"room01_sim-a|pca|{n_voxels}"
+
+    # colour by the query's score: only the scores are fetched, the panel redraws with the score trace
+    seq = card("data-seq")
     page.select_option("#proj-colour", "score")
     page.wait_for_function(f"document.querySelector('#projection-card').dataset.seq !== '{seq}'", timeout=30_000)
-    assert page.get_attribute("#projection-card", "data-updated") == "recoloured"
-    recolour_ms = int(page.get_attribute("#projection-card", "data-update-ms"))
+    assert card("data-updated") == "recoloured" and card("data-path") == "react" and card("data-requests") == "1"
+    # a new query recolours the drawn points in place (Plotly.restyle of the colours, one request: the scores)
+    seq = card("data-seq")
+    submit_query(page, "floor")
+    page.wait_for_function(f"document.querySelector('#projection-card').dataset.seq !== '{seq}'", timeout=30_000)
+    assert card("data-updated") == "recoloured" and card("data-path") == "restyle" and card("data-requests") == "1"
+    trace = page.evaluate("(() => { const t = document.getElementById('proj-plot').data[0];"
+                          " return [t.name, t.marker.color.length, t.x.length]; })()")
+    assert "floor" in trace[0] and trace[1] == trace[2] > 0
+    recolour_ms = int(card("data-update-ms"))
 
     # a box dragged over the left half of the plot: those voxels light up in 3D, the session counts them
     page.evaluate("Plotly.relayout('proj-plot', {dragmode: 'select'})")
@@ -233,9 +260,14 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     page.wait_for_function(f"document.querySelector('#projection-card').dataset.pickRow === '{row}'", timeout=30_000)
     mark = page.evaluate("(() => { const d = document.getElementById('proj-plot').data; const t = d[d.length - 1];"
                          " return [t.name, t.x, t.y]; })()")
+    # marked from the pick event and the coordinates already in the page: no request, only the mark restyled
+    assert card("data-path") == "mark" and card("data-requests") == "0"
+    asked = page.evaluate("performance.getEntriesByType('resource').filter(e => e.name.includes('/api/projection/point')).length")
+    assert asked == 0
     pt = call(dash, page, "GET", f"/api/projection/point?map_id=room01_sim-a&row={row}").json()
-    assert mark[0] == "picked voxel" and mark[1] == [pytest.approx(pt["x"])] and mark[2] == [pytest.approx(pt["y"])]
-    mark_ms = page.get_attribute("#projection-card", "data-update-ms")
+    assert mark[0] == "picked voxel" and mark[1] == [pytest.approx(pt["x"], abs=1e-4)] \
+        and mark[2] == [pytest.approx(pt["y"], abs=1e-4)]
+    mark_ms = card("data-update-ms")
     shot(page, "proj_02_pick")
     assert session(dash, page)["viewer_clients"] >= 1
     # a new query clears the tab's selection: the plot's box goes too

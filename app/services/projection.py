@@ -8,7 +8,10 @@ keys. The panel's payloads are functions of a :class:`~app.services.session.Sess
 - ``view``: the subsample's 2D coordinates, its rows and ground-truth label ids with the label
   legend in the one palette (``LabelSet.colors``), and a line saying what was projected;
 - ``scores``: only the current query's cosine scores and mask of the subsample (what a new query
-  changes), so a recolour never resends the coordinates;
+  changes), so a recolour never resends the coordinates; computed on the subsample's rows only
+  (not the whole map's cosine, which the query panels compute at the same moment);
+- ``coordinates``: every voxel's place in the plane (PCA), float32 bytes, fetched once by the page
+  so that a pick in 3D is marked without a request (``locate`` for the rest);
 - ``locate``: where a voxel (a pick in the 3D view) falls in the plane;
 - ``select``: the voxels of a region of the plane (a lasso or box in the panel) or given rows,
   handed to ``Session.select_rows`` (the 3D view draws them in the selection colour).
@@ -36,6 +39,7 @@ from .inspect import selection_summary
 
 MAX_SIZE = 100_000  # largest subsample a request may ask for (the page draws every point)
 MAX_VERTICES = 1000  # vertices of a selection polygon
+MAX_COORDINATES = 2_000_000  # largest map whose every voxel's place the page may fetch (16 MB of float32)
 DECIMALS = 4  # coordinates and scores are sent rounded (the plot needs no more)
 
 
@@ -111,6 +115,7 @@ def view(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0
         "map_id": map_id, "map": projections.catalogue.info(map_id).name, "method": method,
         "methods": list(METHODS), "available_methods": list(available_methods()), "seed": p.seed, "n_sample": int(len(p.rows)), "n_voxels": p.n_total,
         "normalised": p.normalise, "places_every_voxel": p.places_every_voxel, "description": describe(p),
+        "coordinates": p.places_every_voxel and p.n_total <= MAX_COORDINATES,
         "explained": _rounded(p.fit.explained_ratio) if p.fit is not None else None,
         "rows": p.rows.tolist(), "x": _rounded(p.xy[:, 0]), "y": _rounded(p.xy[:, 1]), "cached": cached}
     if m.labels is not None:
@@ -128,24 +133,46 @@ def view(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0
 
 
 def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE) -> dict:
-    """GET /api/projection/scores: the current query's cosine scores and mask on the subsample (409 without a query)."""
+    """GET /api/projection/scores: the current query's cosine scores and mask on the subsample (409 without a query).
+
+    The scores are ``Projection.cosine`` (``LatentMap.cosine`` on the subsample's rows, kept with
+    the projection): a new query's recolour costs one product of 20k rows, not a pass over the
+    whole map, and does not wait for the query panels' own pass.
+    """
     t0 = time.perf_counter()
-    with s.lock:
-        slot = s.slots[0] if s.slots else None
-        if slot is None or slot.result is None:
-            raise LSMError("no query yet: run a query first", status=409)
-        map_id = slot.map_id
-        m = projections.catalogue.get(map_id)
-        cos = slot.cosine(m)
-        mask = slot.result.mask
-        text = slot.result.text
+    # a snapshot without the session lock: a query replaces ``s.slots`` and a threshold move ``slot.result``
+    # whole (one assignment each), so these references are consistent; the lock is held meanwhile by the
+    # query panels' pass over the whole map, which the recolour would otherwise wait for
+    slots = s.slots
+    slot = slots[0] if slots else None
+    res = slot.result if slot is not None else None
+    if res is None:
+        raise LSMError("no query yet: run a query first", status=409)
+    map_id, tq, mask, text = slot.map_id, slot.tq, res.mask, res.text
+    m = projections.catalogue.get(map_id)
     p, _ = projections.get(map_id, method=method, seed=seed, size=size)
-    sc = cos[p.rows]
+    sc = p.cosine(tq, m.inv_norms)
     lo, hi = (float(v) for v in np.percentile(sc, [1, 99])) if len(sc) else (0.0, 1.0)
     return clean({"map_id": map_id, "query": text, "score_name": "cosine similarity", "n_sample": int(len(p.rows)),
                   "scores": _rounded(sc), "match": mask[p.rows].astype(np.uint8).tolist(),
                   "range": [lo, hi if hi > lo else lo + 1e-6], "n_matches": int(mask[p.rows].sum()),
                   "timing_ms": {"total": (time.perf_counter() - t0) * 1e3}})
+
+
+def coordinates(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE
+                ) -> tuple[str, np.ndarray]:
+    """GET /api/projection/coordinates: (map id, (N, 2) little-endian float32) places of every voxel of the
+    tab's main map (PCA places them all; 409 for a method that does not, or a map above MAX_COORDINATES)."""
+    with s.lock:
+        map_id = s.main_id
+    p, _ = projections.get(map_id, method=method, seed=seed, size=size)
+    if not p.places_every_voxel:
+        raise LSMError(f"a {p.method} projection places only its subsample", field="method", status=409)
+    if p.n_total > MAX_COORDINATES:
+        raise LSMError(f"the map has {p.n_total:,} voxels; the page fetches every voxel's place only up to "
+                       f"{MAX_COORDINATES:,} (use /api/projection/point)", field="map_id", status=409)
+    m = projections.catalogue.get(map_id)
+    return map_id, np.ascontiguousarray(p.all_xy(m.dot, m.inv_norms), dtype="<f4")
 
 
 def locate(projections: Projections, s: Any, map_id: str, row: int, *, method: str = "pca", seed: int = 0,
@@ -228,5 +255,5 @@ def row_selection(m: LatentMap, rows: np.ndarray, *, map_ids: Sequence[str], nam
     return clean(out)
 
 
-__all__ = ["MAX_SIZE", "Projections", "describe", "locate", "region_rows", "row_selection",
+__all__ = ["MAX_COORDINATES", "MAX_SIZE", "Projections", "coordinates", "describe", "locate", "region_rows", "row_selection",
            "scores", "select", "view"]

@@ -5,12 +5,21 @@ a lasso or box in the plot selects every voxel of the map inside that region (PO
 /api/projection/selection: the 3D view draws them in the selection colour, the selection line
 under the view counts them); a voxel picked in 3D is marked in the plot (`pick` events).
 
-A new query only fetches the subsample's scores (/api/projection/scores), never the coordinates.
-The last update's time (request + redraw) is on the card (data-update-ms), for the tests. Nothing
-is fetched or drawn while the plot is off screen (at least half of it must show).
+A new query only fetches the subsample's scores (/api/projection/scores), never the coordinates,
+and restyles the drawn points' colours (Plotly.restyle) instead of redrawing the plot. After the
+first draw, every voxel's place (PCA places them all) is fetched once as float32 bytes
+(/api/projection/coordinates), so a voxel picked in 3D is marked from the pick event alone, with
+no request. On the software-WebGL page the 3D view's frames hold the main thread for 0.3-1 s each:
+every request the panel waits for is a chance to wait behind one, so an update makes at most one.
+
+The last update is on the card, for the tests and the time line: data-update-ms (its time in the
+page: request + redraw), data-path (how it was drawn: "react" = a new plot, "restyle" = only the
+colours or points changed, "mark" = the pick mark moved), data-requests (API requests it made),
+data-done-at (when it ended, ms since the epoch). Nothing is fetched or drawn while the plot is
+off screen (at least half of it must show).
 */
 
-import { api } from "./api.js";
+import { api, fetchFile } from "./api.js";
 import { UI, on } from "./store.js";
 import { $, colour, esc, fmt, fmtInt, readable, toast } from "./util.js";
 import { FONT } from "./plots.js";
@@ -18,7 +27,10 @@ import { FONT } from "./plots.js";
 const PLOT = "proj-plot";
 const CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["toImage", "autoScale2d"] };
 const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loading: null, dragmode: "lasso",
-  selRev: 0, clearSel: false, visible: false, dirty: null, pickEvent: null };
+  selRev: 0, clearSel: false, visible: false, dirty: null, pickEvent: null,
+  all: null,      // Float32Array (2N): every voxel's place, in map row order (null until fetched, or for UMAP)
+  drawn: null,    // what the plot's traces are ("<map>|<method>|<shape>"): a recolour of the same shape restyles
+  nreq: 0 };      // API requests of the update under way
 
 /** Work for the plot runs only while it is on screen (a tab that never scrolls to the projector asks the
  * server for nothing and draws nothing: a drawn plot slowed the page's other updates on software WebGL).
@@ -46,7 +58,7 @@ const note = (t) => { $("#proj-note").textContent = t; };
 /** Time an API call of the panel (kept for the time line: request vs. redraw). */
 async function timed(method, path, body) {
   const t = performance.now();
-  P.serverMs = null;
+  P.serverMs = null; P.nreq += 1;
   try {
     const r = await api(method, path, body);
     if (r && r.timing_ms) P.serverMs = r.timing_ms.total;
@@ -54,10 +66,13 @@ async function timed(method, path, body) {
   } finally { P.requestMs = performance.now() - t; }
 }
 
-function done(t0, what) {
-  const ms = performance.now() - t0;
+function done(t0, what, path) {
+  const now = performance.now(), ms = now - t0;
   const card = $("#projection-card");
   card.dataset.updateMs = ms.toFixed(0);
+  card.dataset.path = path;
+  card.dataset.requests = String(P.nreq);
+  card.dataset.doneAt = (performance.timeOrigin + now).toFixed(1);
   card.dataset.requestMs = (P.requestMs || 0).toFixed(0);
   card.dataset.serverMs = P.serverMs != null ? P.serverMs.toFixed(0) : "";
   card.dataset.updated = what;
@@ -65,7 +80,7 @@ function done(t0, what) {
   const srv = P.serverMs != null ? `, server ${P.serverMs.toFixed(0)} ms` : "";
   $("#proj-time").textContent = `${what} in ${ms.toFixed(0)} ms (request ${(P.requestMs || 0).toFixed(0)} ms${srv})`;
   $("#proj-time").title = "this panel's last update: from the request to the redrawn plot; request = the HTTP round trip, server = the work on the server";
-  P.requestMs = 0; P.serverMs = null;
+  P.requestMs = 0; P.serverMs = null; P.nreq = 0;
 }
 
 /** Fetch the projection of the main map (cached on the server) and draw it. */
@@ -73,15 +88,41 @@ export async function loadProjection() {
   if (!window.Plotly) return;
   const t0 = performance.now();
   const want = `${UI.mainId}|${P.method}`;
-  P.loading = want;
+  P.loading = want; P.nreq = 0;
   let d;
   try { d = await timed("GET", `/api/projection?method=${P.method}`); } catch (e) { P.loading = null; note(e.message); return; }
   if (P.loading !== want) return;  // a newer request is on its way
-  P.data = d; P.scores = null; P.pick = null;
+  P.data = d; P.scores = null; P.pick = null; P.all = null;
   $("#proj-desc").textContent = d.description + (d.explained ? ` · PC1 ${fmt(100 * d.explained[0], 1)}%, PC2 ${fmt(100 * d.explained[1], 1)}% of the variance` : "");
   fillMethods(d);
   if (P.by !== "gt" && UI.lastQuery && UI.lastQuery.query) await fetchScores();
   await draw(t0, "drawn");
+  fetchCoordinates(d);
+}
+
+/** Every voxel's place in the plane (float32 bytes, map row order), once per projection: a pick is then
+ * marked without a request. Not fetched for UMAP (it places its subsample only) or a very large map. */
+async function fetchCoordinates(d) {
+  const card = $("#projection-card");
+  delete card.dataset.coordinates;
+  if (!d.coordinates) return;
+  const key = `${d.map_id}|${d.method}`;
+  try {
+    const r = await fetchFile(`/api/projection/coordinates?method=${d.method}`);
+    const buf = await r.arrayBuffer();
+    if (P.data !== d || decodeURIComponent(r.headers.get("X-LSM-Map") || "") !== d.map_id) return;  // a newer projection
+    P.all = new Float32Array(buf);
+    card.dataset.coordinates = `${key}|${P.all.length / 2}`;
+  } catch (e) { P.all = null; }
+}
+
+/** Where map row ``row`` lies in the plane without asking the server: [x, y], or null if unknown here. */
+function placeOf(row) {
+  if (P.all && 2 * row + 1 < P.all.length) return [P.all[2 * row], P.all[2 * row + 1]];
+  const rows = P.data.rows;
+  let lo = 0, hi = rows.length;
+  while (lo < hi) { const k = (lo + hi) >> 1; if (rows[k] < row) lo = k + 1; else hi = k; }
+  return lo < rows.length && rows[lo] === row ? [P.data.x[lo], P.data.y[lo]] : null;
 }
 
 /** The method picker from the server's list (the ones this installation cannot run are disabled). */
@@ -106,9 +147,22 @@ async function fetchScores() {
   try { P.scores = await timed("GET", `/api/projection/scores?method=${P.method}`); } catch (e) { P.scores = null; note(e.message); }
 }
 
+/** What the traces of the current colouring are: "gt" (one per label), "plain", "score" (one, coloured by
+ * score) or "match" (non-matches, matches). */
+const shapeOf = () => (P.by === "gt" || !P.scores ? (P.data.labels ? "gt" : "plain") : P.by);
+const drawnKey = () => `${P.data.map_id}|${P.method}|${shapeOf()}`;
+
+/** The points of the subsample split by the query's mask: [[non-match indices], [match indices]]. */
+function byMatch(s) {
+  const m = [], n = [];
+  s.match.forEach((v, i) => (v ? m : n).push(i));
+  return [n, m];
+}
+const take = (a, idx) => idx.map((i) => a[i]);
+
 function traces() {
   const d = P.data, out = [];
-  if (P.by === "gt" || !P.scores) {
+  if (shapeOf() === "gt" || shapeOf() === "plain") {
     if (P.by !== "gt") note("Run a query to colour by its score; showing ground-truth labels.");
     if (d.labels) {
       const groups = {};
@@ -130,11 +184,10 @@ function traces() {
         colorbar: { title: { text: "cosine", side: "right", font: { size: 10 } }, thickness: 10, len: 0.8, tickfont: { size: 9 } } },
       hovertemplate: "cos %{text:.3f}<br>row %{customdata}<extra></extra>", showlegend: false });
   } else {
-    const s = P.scores, m = [], n = [];
-    s.match.forEach((v, i) => (v ? m : n).push(i));
+    const [n, m] = byMatch(P.scores);
     for (const [idx, name, col] of [[n, "no match", colour("non-match")], [m, "match", colour("match")]])
-      out.push({ type: "scattergl", mode: "markers", name: `${name} (${fmtInt(idx.length)})`, x: idx.map((i) => d.x[i]), y: idx.map((i) => d.y[i]),
-        customdata: idx.map((i) => d.rows[i]), marker: { color: col, size: 3, opacity: 0.8 }, hovertemplate: `${name}<br>row %{customdata}<extra></extra>` });
+      out.push({ type: "scattergl", mode: "markers", name: `${name} (${fmtInt(idx.length)})`, x: take(d.x, idx), y: take(d.y, idx),
+        customdata: take(d.rows, idx), marker: { color: col, size: 3, opacity: 0.8 }, hovertemplate: `${name}<br>row %{customdata}<extra></extra>` });
   }
   if (P.by === "gt" || P.scores) note("Lasso or box: those voxels light up in the 3D view. Click a voxel in 3D: it is marked here.");
   const pk = P.pick;
@@ -161,32 +214,55 @@ async function draw(t0, what) {
     legend: { font: { size: 9 }, itemsizing: "constant", x: 1, xanchor: "right", y: 1, bgcolor: "rgba(255,255,255,.75)" } };
   if (P.clearSel) { layout.selections = []; P.clearSel = false; }
   await Plotly.react(el, traces(), layout, CFG);
-  done(t0, what);
+  P.drawn = drawnKey();
+  done(t0, what, "react");
 }
 
-/** Recolour after a new query or colour choice: only the subsample's scores come from the server. */
+/** Recolour after a new query or colour choice: only the subsample's scores come from the server; when the
+ * plot already has this colouring's traces, only their colours (score) or points (match) are restyled. */
 async function recolour() {
   if (!P.data) return loadProjection();
   const t0 = performance.now();
+  P.nreq = 0;
   if (P.by !== "gt") await fetchScores();
-  await draw(t0, "recoloured");
+  const el = $("#" + PLOT), shape = shapeOf();
+  if (!el.data || P.clearSel || P.drawn !== drawnKey() || (shape !== "score" && shape !== "match")) return draw(t0, "recoloured");
+  const s = P.scores, d = P.data;
+  if (shape === "score") {
+    await Plotly.restyle(el, { "marker.color": [s.scores], "marker.cmin": [s.range[0]], "marker.cmax": [s.range[1]],
+      text: [s.scores], name: [`cosine to “${s.query}”`] }, [0]);
+  } else {
+    const [n, m] = byMatch(s);
+    await Plotly.restyle(el, { x: [take(d.x, n), take(d.x, m)], y: [take(d.y, n), take(d.y, m)],
+      customdata: [take(d.rows, n), take(d.rows, m)], name: [`no match (${fmtInt(n.length)})`, `match (${fmtInt(m.length)})`] }, [0, 1]);
+  }
+  done(t0, "recoloured", "restyle");
 }
 
-/** Mark the voxel picked in the 3D view (a `pick` event of the session). */
+/** Mark the voxel picked in the 3D view (a `pick` event of the session): its place comes from the voxels'
+ * coordinates already in the page (no request; /api/projection/point only before they arrived), and only the
+ * mark trace is restyled. */
 export async function markPick(d) {
   if (!P.visible) { P.pickEvent = d; return; }
   if (!P.data || !window.Plotly) return;
-  if (!d || !d.hit || d.map_id !== P.data.map_id) { if (P.pick) { P.pick = null; await draw(performance.now(), "unmarked"); } return; }
-  const t0 = performance.now();
-  let p;
-  try { p = await timed("GET", `/api/projection/point?method=${P.method}&map_id=${encodeURIComponent(d.map_id)}&row=${d.row}`); } catch (e) { return; }
-  if (p.x == null) { note("The picked voxel is outside the UMAP subsample: it has no place in this plot."); return; }
-  P.pick = p;
-  const el = $("#" + PLOT);
-  if (el.data) await Plotly.restyle(el, { x: [[p.x]], y: [[p.y]], showlegend: true }, [el.data.length - 1]);  // only the mark moves
-  else await draw(t0, "drawn");
-  $("#projection-card").dataset.pickRow = String(p.row);
-  done(t0, "marked");
+  const el = $("#" + PLOT), t0 = performance.now();
+  P.nreq = 0;
+  if (!d || !d.hit || d.map_id !== P.data.map_id) {
+    if (P.pick) { P.pick = null; if (el.data) await Plotly.restyle(el, { x: [[]], y: [[]], showlegend: false }, [el.data.length - 1]); done(t0, "unmarked", "mark"); }
+    return;
+  }
+  let xy = placeOf(d.row);
+  if (!xy) {
+    let p;
+    try { p = await timed("GET", `/api/projection/point?method=${P.method}&map_id=${encodeURIComponent(d.map_id)}&row=${d.row}`); } catch (e) { return; }
+    if (p.x == null) { note("The picked voxel is outside the UMAP subsample: it has no place in this plot."); return; }
+    xy = [p.x, p.y];
+  }
+  P.pick = { row: d.row, x: xy[0], y: xy[1] };
+  if (el.data) await Plotly.restyle(el, { x: [[xy[0]]], y: [[xy[1]]], showlegend: true }, [el.data.length - 1]);  // only the mark moves
+  else { await draw(t0, "drawn"); }
+  $("#projection-card").dataset.pickRow = String(d.row);
+  done(t0, "marked", "mark");
 }
 
 async function selected(ev) {
@@ -198,13 +274,14 @@ async function selected(ev) {
   if (poly.length > 1000) { const k = Math.ceil(poly.length / 1000); poly = poly.filter((_, i) => i % k === 0); }
   const t0 = performance.now();
   try {
+    P.nreq = 0;
     const r = await timed("POST", "/api/projection/selection", { polygon: poly, method: P.method });
     const card = $("#projection-card");
     card.dataset.selected = String(r.n_selected);
     note(r.scope === "map"
       ? `${fmtInt(r.n_selected)} voxels of the map lie inside the region (every voxel, not only the plotted ones): lit in the 3D view.`
       : `${fmtInt(r.n_selected)} plotted voxels inside the region: lit in the 3D view.`);
-    done(t0, "selected");
+    done(t0, "selected", "select");
   } catch (e) { toast(e.message); }
 }
 

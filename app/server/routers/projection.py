@@ -7,8 +7,9 @@ the selection is a POST (it changes the tab's 3D view).
 from __future__ import annotations
 
 from typing import Annotated, Literal, Optional
+from urllib.parse import quote
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.projection import DEFAULT_SIZE, METHODS
@@ -46,6 +47,17 @@ def projection(session: ShownDep, services: ServicesDep, method: Method = "pca",
 def projection_scores(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
                       size: Size = DEFAULT_SIZE) -> dict:
     return P.scores(services.projections, session, method=method, seed=seed, size=size)
+
+
+@router.get("/projection/coordinates", response_class=Response,
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "description": "every voxel's (x, y) in map row order, little-endian float32"}},
+            summary="Every voxel of the main map placed in the projection (PCA; fetched once, so a pick needs no request)")
+def projection_coordinates(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
+                           size: Size = DEFAULT_SIZE) -> Response:
+    map_id, xy = P.coordinates(services.projections, session, method=method, seed=seed, size=size)
+    return Response(xy.tobytes(), media_type="application/octet-stream",
+                    headers={"X-LSM-Map": quote(map_id, safe=""), "X-LSM-Voxels": str(len(xy))})
 
 
 @router.get("/projection/point", summary="Where one voxel of the main map (e.g. the picked one) lies in the projection")
