@@ -28,6 +28,11 @@ def register(sub) -> None:
     p.add_argument("--eval", dest="eval_dir", default=None,
                    help="folder of an `lsm eval` run for the distinctness panels (default: computed on first need "
                         "and cached in the user's cache, ~/.cache/lsm-inspector/eval/)")
+    p.add_argument("--points", type=int, default=None, metavar="N",
+                   help="point budget of the 3D view: at most N voxels drawn per map (default 500000); a larger map "
+                        "is drawn as an overview that keeps every label and every match, refined where you look "
+                        "(height cut, box selection, zoom); picking and counts always use the whole map. Each tab "
+                        "can change it in its view options")
     p.add_argument("--export-dir", default=None, help="folder for exports saved by the server (default ./exports)")
     p.add_argument("--session-timeout", type=float, default=1800.0, metavar="S",
                    help="drop a browser tab's session after S seconds without requests, viewer or event stream "
@@ -84,12 +89,20 @@ def run(args) -> int:
     from app.server.runner import Dashboard
     from app.server.security import is_loopback
 
+    from app.viewer import check_budget
+
     t0 = time.time()
+    try:
+        points = check_budget(args.points) if args.points is not None else None
+    except LSMError as e:
+        raise LSMError(str(e), field="--points") from None
     maps = args.maps or [ensure_samples(sample_dir())]
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
                      eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
                      max_sessions=args.max_sessions, token=args.token or os.environ.get(TOKEN_ENV) or None,
                      allow_hosts=args.allow_host)
+    if points is not None:
+        dash.viewer.points = points  # the budget every new tab's scene starts with
     infos = dash.services.catalogue.infos
     n = len(infos)
     sim = sum(i.header.simulated for i in infos.values())

@@ -31,7 +31,7 @@ from backend.jsonsafe import clean
 from backend.latent_map import LatentMap
 from backend.query import QueryParams, QueryResult, Truth, TruthParams, get_mode, modes, resolve_truth, run
 
-from app.viewer import SELECTION, CameraPose, Scene
+from app.viewer import SELECTION, CameraPose, Scene, check_budget, rect_select
 
 from .colouring import Colouring, SlotInput, base_colours, colour_slots
 from .inspect import instance_rows, pick, select, voxel_info
@@ -300,9 +300,10 @@ class Session:
             return legend
 
     def set_style(self, *, point_scale: float | None = None, shaded: bool | None = None,
-                  background: str | None = "keep", rgb_tint: bool | None = None) -> dict:
+                  background: str | None = "keep", rgb_tint: bool | None = None, points: int | None = None) -> dict:
         """The 3D view's look: point size (x cell size, 0.2-4), shading, background (``#rrggbb``,
-        None for the default) and RGB-tinted non-matches (a recolour). Returns :meth:`style`."""
+        None for the default), RGB-tinted non-matches (a recolour) and the point budget (``points``:
+        at most that many voxels drawn per map, an overview beyond it). Returns :meth:`style`."""
         if point_scale is not None and not (math.isfinite(point_scale) and 0.2 <= point_scale <= 4.0):
             raise LSMError("point size must be 0.2 to 4 (times the cell size)", field="point_scale")
         bg: Any = "keep"
@@ -313,7 +314,12 @@ class Session:
                 bg = tuple(int(background[i:i + 2], 16) for i in (1, 3, 5))
             else:
                 raise LSMError(f"background must be a colour #rrggbb, got {background!r}", field="background")
+        if points is not None:
+            check_budget(points)
         with self.lock:
+            if points is not None:
+                self.ensure_view()
+                self.scene.set_budget(points)
             self.scene.set_style(point_scale=point_scale, shaded=shaded, background=bg)
             if rgb_tint is not None and bool(rgb_tint) != self.colouring.rgb_tint:
                 self.colouring = dataclasses.replace(self.colouring, rgb_tint=bool(rgb_tint))
@@ -321,9 +327,11 @@ class Session:
             return self.style()
 
     def style(self) -> dict:
-        """{point_scale, shaded, background, rgb_tint, legend} of this session's 3D view."""
+        """{point_scale, shaded, background, rgb_tint, legend, points} of this session's 3D view
+        (``points``: the point budget and how many voxels the view draws of how many)."""
         with self.lock:
-            return {**self.scene.style(), "rgb_tint": self.colouring.rgb_tint, "legend": self.legend}
+            return {**self.scene.style(), "rgb_tint": self.colouring.rgb_tint, "legend": self.legend,
+                    "points": self.scene.points_state()}
 
     def _recolour(self) -> dict:
         """Compute and send the colours of every shown map; returns the legend the page draws."""
@@ -338,9 +346,10 @@ class Session:
         cols, legend = colour_slots(inputs, self.colouring)
         for k, col in enumerate(cols):
             if k < len(self.scene.clouds):
-                self.scene.set_colors(k, col)
+                self.scene.set_colors(k, col, keep=inputs[k].mask)  # matches stay drawn under the point budget
         self.scene.flush()
         legend["seq"] = self._colour_applied
+        legend["points"] = self.scene.points_state()
         self.legend = legend
         return legend
 
@@ -404,6 +413,10 @@ class Session:
                                         screen_min, screen_max)
             self.last_selection = sel
             self.scene.show_boxes("selection", boxes)
+            for c in self.scene.clouds:  # the selected voxels drawn at full resolution (under a point budget)
+                if c.n_drawn < len(c.rows):
+                    inside = rect_select(c.shown_positions(), camera, screen_min, screen_max)
+                    self.scene.set_focus(c.slot, np.asarray(c.rows)[inside])
         self._publish("selection", sel)
         return sel
 
@@ -445,6 +458,7 @@ class Session:
         """A viewer client of this session moved its camera (viser's thread pool; no session lock)."""
         self.camera = pose.as_dict()
         self.touch()
+        self.scene.look(pose)  # under a point budget: what the camera sees is refined (a worker thread)
         now = time.monotonic()
         if now - self._camera_event >= CAMERA_EVENT_S:
             self._camera_event = now

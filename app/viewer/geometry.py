@@ -20,8 +20,8 @@ from viser import transforms as vtf
 
 from backend.latent_map import LatentMap
 
-__all__ = ["CameraPose", "GeometryCache", "MapGeometry", "box_segments", "camera_looking_at", "project",
-           "ray_pick", "rect_select", "voxel_shade"]
+__all__ = ["CameraPose", "GeometryCache", "MapGeometry", "box_segments", "budget_rows", "camera_looking_at",
+           "grid_rows", "project", "ray_pick", "rect_select", "voxel_shade"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -144,8 +144,10 @@ class MapGeometry:
     hi: np.ndarray  # (3,) max corner
     ceiling_z: float | None  # height just below the ceiling (GT labels), map coordinates
     indices: np.ndarray | None = None  # (N, 3) integer grid cells (for the shading)
+    labels: np.ndarray | None = None  # (N,) GT label ids (the point budget keeps every label visible)
     _shade: np.ndarray | None = None
     _below: OrderedDict = field(default_factory=OrderedDict)
+    _overviews: OrderedDict = field(default_factory=OrderedDict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def below(self, z: float | None) -> tuple[np.ndarray | None, np.ndarray]:
@@ -170,6 +172,24 @@ class MapGeometry:
                 self._below.popitem(last=False)
         return hit
 
+
+    def overview(self, z: float | None, budget: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, points) of the overview under height ``z`` within ``budget`` points (:func:`budget_rows`
+        of the voxels below the cut, labels kept), computed once per (cut, budget) and shared."""
+        key = (None if z is None else round(float(z), 6), int(budget))
+        with self._lock:
+            hit = self._overviews.get(key)
+            if hit is not None:
+                self._overviews.move_to_end(key)
+                return hit
+        rows, _ = self.below(z)
+        drawn = budget_rows(self.indices, self.labels, budget, rows=rows)
+        hit = (drawn, np.ascontiguousarray(self.points[drawn]))
+        with self._lock:
+            self._overviews[key] = hit
+            while len(self._overviews) > 4:
+                self._overviews.popitem(last=False)
+        return hit
 
     @property
     def shade(self) -> np.ndarray:
@@ -265,6 +285,92 @@ class GeometryCache:
             return g
         pts = np.ascontiguousarray(m.positions, dtype=np.float32)
         g = MapGeometry(pts, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64),
-                        _ceiling_z(m, pts), np.asarray(m.indices))
+                        _ceiling_z(m, pts), np.asarray(m.indices),
+                        None if m.labels is None else np.asarray(m.labels))
         with self._lock:
             return self._by_map.setdefault(m, g)
+
+
+# ---------------------------------------------------------------------------------------------
+# the point budget: which rows a map's cloud draws when it has more voxels than the budget
+
+def grid_rows(indices: np.ndarray, rows: np.ndarray, n_max: int, *, seed: int = 0) -> np.ndarray:
+    """At most ``n_max`` of ``rows`` (int64, map rows): one voxel per cell of a coarser grid.
+
+    Voxel-grid downsampling on the integer grid indices: the cells of a grid ``s`` times coarser
+    (``s`` a float >= 1, grown until the occupied coarse cells fit ``n_max``), one voxel each (a
+    seeded random one of the cell), then topped up to ``n_max`` with seeded random others, so the
+    budget is used and the extent of ``rows`` is kept (every coarse cell keeps a voxel).
+    Deterministic: the same rows for the same input and seed. Returns sorted rows.
+    """
+    rows = np.asarray(rows, np.int64)
+    if n_max <= 0 or len(rows) == 0:
+        return rows[:0]
+    if len(rows) <= n_max:
+        return np.sort(rows)
+    rng = np.random.default_rng(seed)
+    perm = rows[rng.permutation(len(rows))]
+    idx = np.asarray(indices)[perm].astype(np.int64)
+    idx -= idx.min(axis=0)
+    s = max(1.0, float(np.sqrt(len(rows) / n_max)))  # surfaces (what maps are) thin out with the square
+    for _ in range(12):
+        c = np.floor(idx / s).astype(np.int64)
+        dims = c.max(axis=0) + 1
+        key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
+        _, first = np.unique(key, return_index=True)
+        if len(first) <= n_max:
+            break
+        s *= max(1.02, float(np.sqrt(len(first) / n_max)) * 1.01)
+    else:  # pragma: no cover - s grows geometrically, a single cell always fits
+        first = first[:n_max]
+    chosen = np.zeros(len(perm), bool)
+    chosen[first] = True
+    rest = np.flatnonzero(~chosen)[: n_max - len(first)]  # perm is random: the first of the rest are
+    chosen[rest] = True
+    return np.sort(perm[chosen])
+
+
+def budget_rows(indices: np.ndarray, labels: np.ndarray | None, budget: int, *, rows: np.ndarray | None = None,
+                keep: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
+    """The rows a cloud draws under a point budget: a subset of ``rows`` (default every row), sorted.
+
+    - every row of ``keep`` (bool (N,) or row numbers, e.g. a query's matches) that is in ``rows``;
+      if those alone exceed ``budget``, a voxel-grid downsample of them (:func:`grid_rows`: their
+      extent kept) of ``budget`` rows;
+    - every ground-truth label present in ``rows`` keeps at least one voxel, and small labels
+      (at most a quarter of the remaining budget shared by the labels) are kept whole, smallest first;
+    - the rest of the budget: a voxel-grid downsample of the other rows.
+
+    Never more than ``budget`` rows, except one voxel per label beyond it when the kept rows
+    alone fill it. All of ``rows`` when they fit. Deterministic (``seed``).
+    """
+    n_all = len(indices)
+    rows = np.arange(n_all, dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
+    budget = int(budget)
+    if len(rows) <= budget:
+        return rows
+    inside = np.zeros(n_all, bool)
+    inside[rows] = True
+    take = np.zeros(n_all, bool)
+    if keep is not None:
+        keep = np.asarray(keep)
+        k = np.flatnonzero(keep) if keep.dtype == bool else keep.astype(np.int64)
+        k = k[inside[k]]
+        take[k if len(k) <= budget else grid_rows(indices, k, budget, seed=seed)] = True
+    left = budget - int(take.sum())
+    if labels is not None:
+        lab = np.asarray(labels)[rows].astype(np.int64)
+        present, first, counts = np.unique(lab, return_index=True, return_counts=True)
+        take[rows[first]] = True  # one voxel of every label
+        left = budget - int(take.sum())
+        if left > 0:
+            cap = left // (4 * len(present))
+            small = present[counts <= cap]
+            if len(small):
+                whole = np.isin(lab, small)
+                take[rows[whole]] = True
+                left = budget - int(take.sum())
+    if left > 0:
+        others = rows[~take[rows]]
+        take[grid_rows(indices, others, left, seed=seed)] = True
+    return np.flatnonzero(take)

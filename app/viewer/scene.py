@@ -40,13 +40,14 @@ from typing import Any, Callable, Iterable, Literal, Sequence
 import numpy as np
 import viser
 
+from backend.errors import LSMError
 from backend.latent_map import LatentMap
 
 from .colours import HIGHLIGHT, SELECTION
-from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments
+from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments, budget_rows, grid_rows, project
 
-__all__ = ["MapCloud", "Scene", "Viewer", "ceiling_cut", "client_request_path", "pose_of", "session_of_path",
-           "share_points", "SESSION_RE"]
+__all__ = ["DEFAULT_POINTS", "MapCloud", "Scene", "Viewer", "ceiling_cut", "check_budget", "client_request_path",
+           "pose_of", "session_of_path", "share_points", "SESSION_RE"]
 
 log = logging.getLogger("lsm.viewer")
 
@@ -54,6 +55,25 @@ SESSION_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 _SESSION_PATH = re.compile(r"^/s/([A-Za-z0-9_-]{8,64})/?$")
 
 Preset = Literal["top", "oblique", "reset"]
+DEFAULT_POINTS = 500_000  # the point budget: at most this many voxels drawn per map (`lsm serve --points`)
+MIN_POINTS, MAX_POINTS = 1_000, 20_000_000
+CHUNK = 50_000  # detail points per node of a progressive refinement
+OVERVIEW_SHARE = 0.6  # of the budget: the overview; the rest: matches beyond it, then the detail looked at
+ZOOM_SHARE = 0.6  # a camera that sees less than this share of a map's shown voxels gets them refined
+_REFINER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lsm-refine")  # never on a request's thread
+
+
+def check_budget(points: Any) -> int:
+    """The point budget as an int, or the LSMError of a bad one (names the CLI option and the API field)."""
+    try:
+        n = int(points)
+        ok = n == points and MIN_POINTS <= n <= MAX_POINTS
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise LSMError(f"the point budget must be a whole number of points from {MIN_POINTS:,} to {MAX_POINTS:,}, "
+                       f"got {points!r}", field="points")
+    return n
 _ALL = frozenset({"clouds", "labels", "overlays", "camera"})
 _SHAPE = frozenset({"clouds", "labels", "overlays"})
 _OVERLAYS = frozenset({"overlays"})
@@ -130,6 +150,12 @@ class MapCloud:
     ``colors`` covers every voxel of the map (N rows); the cloud shows the voxels of ``rows``
     (all of them unless a height cut hides some, e.g. the ceiling). Assigning ``colors``
     recolours the cloud in every client showing the scene.
+
+    Under a point budget (:meth:`Scene.set_budget`) the clients draw a subset of ``rows``
+    (:meth:`drawn_rows`): an overview (``_drawn``), the query's matches missing from it
+    (``_extra``) and full-resolution chunks of the region looked at (``_detail``), each its own
+    client-local node; picking and selections use ``rows`` and ``shown_positions`` (every voxel
+    below the cut), never the drawn subset.
     """
 
     slot: int
@@ -141,6 +167,12 @@ class MapCloud:
     _colors: np.ndarray
     _rows: np.ndarray | None = None
     _points: np.ndarray | None = None  # shown voxel centres, map coordinates (shared array)
+    _drawn: np.ndarray | None = None  # rows of the overview node (None: every shown voxel is drawn)
+    _drawn_points: np.ndarray | None = None  # their centres (shared by the scenes drawing the same overview)
+    _extra: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # matches beyond the overview
+    _detail: list = field(default_factory=list)  # full-resolution chunks (rows) of the region looked at
+    _keep: np.ndarray | None = None  # (N,) bool: voxels that must be drawn (the query's matches)
+    _colver: int = 0  # bumped with every recolour: a client's node with an older version gets new colours
 
     @property
     def positions(self) -> np.ndarray:
@@ -177,6 +209,40 @@ class MapCloud:
         """(len(rows), 3) uint8: what the viewer draws for the shown voxels (for still pictures)."""
         return self._shown_colors()
 
+    def _node_colors(self, rows: np.ndarray | None) -> np.ndarray:
+        """The colours clients draw for map ``rows`` (None: the shown voxels): only those are sent."""
+        if rows is None:
+            return self._shown_colors()
+        col = self._colors[rows]
+        if not self._scene.shaded:
+            return col
+        return (col * self._geom.shade[rows][:, None]).astype(np.uint8)
+
+    def drawn_rows(self) -> np.ndarray:
+        """Rows of every voxel the clients draw (overview, matches beyond it, detail chunks)."""
+        base = self.rows if self._drawn is None else self._drawn
+        return np.concatenate([np.asarray(base, np.int64), self._extra, *self._detail])
+
+    @property
+    def n_drawn(self) -> int:
+        base = (len(self._rows) if self._rows is not None else self.latent_map.n) if self._drawn is None \
+            else len(self._drawn)
+        return base + len(self._extra) + sum(len(d) for d in self._detail)
+
+    def _nodes(self) -> list[tuple[str, np.ndarray | None, np.ndarray]]:
+        """(node name, map rows or None for all shown, points) of every node this cloud draws."""
+        base = f"/maps/m{self.slot}"
+        if self._drawn is None:
+            out = [(base, None, self._points)]
+        else:
+            out = [(base, self._drawn, self._drawn_points)]
+        pts = self._geom.points
+        if len(self._extra):
+            out.append((base + "_matches", self._extra, pts[self._extra]))
+        for k, d in enumerate(self._detail):
+            out.append((base + f"_detail{k}", d, pts[d]))
+        return out
+
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._geom.lo + self.offset, self._geom.hi + self.offset
@@ -199,8 +265,13 @@ class Scene:
 
     def __init__(self, audience: Callable[[], Iterable[Any]] = lambda: (), *, geometry: GeometryCache | None = None,
                  point_scale: float = 1.0, cameras: Callable[[Iterable[Any]], CameraPose | None] | None = None,
-                 gap: float = 1.0) -> None:
+                 gap: float = 1.0, points: int = DEFAULT_POINTS) -> None:
         self._audience = audience
+        self._budget = check_budget(points)
+        self._focus: dict[int, np.ndarray] = {}  # slot -> rows looked at (box selection, zoom)
+        self._refine_gen = 0  # a newer refinement (or a new plan) makes a running one stop
+        self._look_pose: CameraPose | None = None
+        self._look_busy = False
         self._geometry = geometry or GeometryCache()
         self._point_scale = float(point_scale)
         self._latest_camera = cameras or (lambda clients: None)
@@ -254,6 +325,7 @@ class Scene:
                 col = colors[slot] if colors is not None else np.full((m.n, 3), 200, np.uint8)
                 clouds.append(MapCloud(slot, names[slot], m, off, self, g, self._check_colors(m, col)))
             self._clouds = clouds
+            self._focus.clear()
             if cut == "auto":
                 self._cut = ceiling_cut(clouds)
             elif cut != "keep":
@@ -275,6 +347,48 @@ class Scene:
         for c in self._clouds:
             z = None if self._cut is None else self._cut - float(c.offset[2])
             c._rows, c._points = c._geom.below(z)
+            self._plan(c)
+        self._refine()
+
+    def _plan(self, c: MapCloud) -> bool:
+        """Choose what ``c``'s clients draw under the budget; True when the overview node changed.
+
+        A map whose shown voxels fit the budget is drawn whole. Otherwise the overview (shared:
+        :meth:`MapGeometry.overview`, every label kept) takes ``OVERVIEW_SHARE`` of the budget; the
+        rest is kept for the query's matches the overview lacks (their own small node, ``_extra``:
+        a query sends colours and a few points, not the overview again) and then for the detail
+        of the region looked at. Matches that do not fit the rest get an overview built around
+        them instead (every match drawn, or a downsample of them keeping their extent when they
+        alone exceed the budget). Detail chunks are dropped (:meth:`_refine` sends them again).
+        """
+        old = c._drawn
+        c._detail = []
+        n_shown = len(c._rows) if c._rows is not None else c.latent_map.n
+        empty = np.zeros(0, np.int64)
+        if n_shown <= self._budget:
+            c._drawn, c._drawn_points, c._extra = None, None, empty
+            return old is not None
+        z = None if self._cut is None else self._cut - float(c.offset[2])
+        reserve = self._budget - int(self._budget * OVERVIEW_SHARE)
+        base, base_pts = c._geom.overview(z, self._budget - reserve)
+        extra = empty
+        if c._keep is not None:
+            want = c._keep if z is None else c._keep & (c._geom.points[:, 2] <= round(float(z), 6))
+            inb = np.zeros(c.latent_map.n, bool)
+            inb[base] = True
+            extra = np.flatnonzero(want & ~inb)
+            if len(extra) > reserve:
+                g = c._geom
+                drawn = budget_rows(g.indices, g.labels, self._budget, rows=c._rows, keep=want)
+                same = old is not None and len(old) == len(drawn) and np.array_equal(old, drawn)
+                if not same:
+                    c._drawn, c._drawn_points = drawn, np.ascontiguousarray(g.points[drawn])
+                c._extra = empty
+                return not same
+        c._extra = extra
+        changed = old is not base
+        c._drawn, c._drawn_points = base, base_pts
+        return changed
 
     def _place_labels(self) -> None:
         self._labels.clear()
@@ -300,16 +414,165 @@ class Scene:
         """The cut that hides the ceiling of the shown maps (None without ceiling labels)."""
         return ceiling_cut(self.clouds)
 
-    def set_colors(self, slot: int, colors: np.ndarray) -> None:
-        """Recolour the cloud of ``slot`` in every client showing the scene."""
+    def set_colors(self, slot: int, colors: np.ndarray, *, keep: np.ndarray | None | Literal["same"] = "same") -> None:
+        """Recolour the cloud of ``slot`` in every client showing the scene.
+
+        ``keep``: (N,) bool voxels that stay drawn under the point budget (the query's matches;
+        None: no query; ``"same"``: unchanged). Only the colours of the drawn voxels are sent;
+        when the matches change, the node of the matches beyond the overview is sent again (and
+        the overview itself when they do not fit beside it).
+        """
         with self._lock:
             cloud = self._clouds[slot]
             cloud._colors = self._check_colors(cloud.latent_map, colors)
-            shown = cloud._shown_colors()
-            for _, handles in self._handles.values():
-                h = handles.get(f"/maps/m{slot}")
+            replan = not (isinstance(keep, str) and keep == "same")
+            if replan:
+                new = None if keep is None else np.asarray(keep, bool)
+                same = (new is None and cloud._keep is None) or (
+                    new is not None and cloud._keep is not None and np.array_equal(new, cloud._keep))
+                replan = not same
+                cloud._keep = new
+            if replan:
+                old_extra = cloud._extra
+                rebased = self._plan(cloud)
+                cloud._colver += 1
+                if rebased or not np.array_equal(old_extra, cloud._extra):
+                    self._refine()  # sends the new nodes (with the new colours), recolours the others
+                    return
+                self._refine()
+            self._recolour_nodes(cloud)
+
+    def _recolour_nodes(self, c: MapCloud) -> None:
+        """Send new colours to every node of ``c`` in every client (the points stay)."""
+        c._colver += 1
+        nodes = [(name, c._node_colors(rows)) for name, rows, _ in c._nodes()]
+        for cid, (_, handles) in self._handles.items():
+            sent = self._sent.setdefault(cid, {})
+            for name, col in nodes:
+                h = handles.get(name)
                 if h is not None:
-                    h.colors = shown if len(shown) else shown[:1]
+                    h.colors = col if len(col) else c._colors[:1]
+                    if name in sent:
+                        sent[name] = (sent[name][0], c._colver)
+
+    # -------------------------------------------------------------- the point budget
+    @property
+    def budget(self) -> int:
+        """At most this many points per map are drawn (an overview beyond it; :meth:`set_budget`)."""
+        return self._budget
+
+    def set_budget(self, points: int) -> int:
+        """Draw at most ``points`` voxels per map: a map with more is drawn as an overview subsample."""
+        with self._lock:
+            points = check_budget(points)
+            if points != self._budget:
+                self._budget = points
+                for c in self._clouds:
+                    self._plan(c)
+                self._send_all(frozenset({"clouds"}))
+                self._refine()
+            return self._budget
+
+    def points_state(self) -> dict:
+        """What the clients draw: ``{"budget", "shown", "total", "overview", "detail"}`` over the shown maps."""
+        with self._lock:
+            total = sum(c.latent_map.n for c in self._clouds)
+            shown = sum(c.n_drawn for c in self._clouds)
+            return {"budget": self._budget, "shown": int(shown), "total": int(total),
+                    "overview": any(c._drawn is not None for c in self._clouds),
+                    "detail": int(sum(len(d) for c in self._clouds for d in c._detail))}
+
+    def set_focus(self, slot: int, rows: np.ndarray | None) -> None:
+        """Draw the voxels ``rows`` of map ``slot`` (a box selection, the view of a zoomed camera) at full
+        resolution, progressively, on top of the overview; None drops the detail again."""
+        with self._lock:
+            if slot >= len(self._clouds):
+                return
+            if rows is None or len(rows) == 0:
+                if self._focus.pop(slot, None) is None:
+                    return
+            else:
+                self._focus[slot] = np.unique(np.asarray(rows, np.int64))
+            self._refine()
+
+    def look(self, pose: CameraPose) -> None:
+        """A client's camera moved: refine what its view frustum shows (at most one computation at a time,
+        on a worker thread, with the latest pose; a camera that sees most of a map drops the detail)."""
+        with self._lock:
+            self._look_pose = pose
+            if self._look_busy or not any(c._drawn is not None for c in self._clouds):
+                return
+            self._look_busy = True
+        _REFINER.submit(self._look_worker)
+
+    def _look_worker(self) -> None:
+        while True:
+            with self._lock:
+                pose, self._look_pose = self._look_pose, None
+                if pose is None or self._closed:
+                    self._look_busy = False
+                    return
+                clouds = [c for c in self._clouds if c._drawn is not None]
+            for c in clouds:
+                try:
+                    uv, depth = project(c.shown_positions(), pose)
+                except Exception:  # noqa: BLE001 - a degenerate camera
+                    continue
+                inside = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1)
+                n_in = int(inside.sum())
+                zoomed = n_in < ZOOM_SHARE * len(inside)
+                with self._lock:
+                    if c not in self._clouds:
+                        continue
+                    if zoomed and n_in:
+                        self._focus[c.slot] = np.asarray(c.rows, np.int64)[inside]
+                    else:
+                        self._focus.pop(c.slot, None)
+                    self._refine()
+
+    def _refine(self) -> None:
+        """Start sending the detail chunks of the focused regions (a worker thread; caller holds the lock).
+
+        For each focused map: the focused voxels not drawn yet, at most what the budget leaves
+        beside the overview and the matches (a voxel-grid downsample of them beyond it), in chunks of ``CHUNK`` in a seeded random order,
+        so the first chunk already covers the region coarsely and each next one makes it finer.
+        Each chunk is its own client-local node. A newer plan or focus stops a running refinement.
+        """
+        self._refine_gen += 1
+        gen = self._refine_gen
+        for c in self._clouds:
+            if c._detail:
+                c._detail = []
+        self._send_all(frozenset({"clouds"}))  # the dropped chunks go
+        if not self._focus:
+            return
+        _REFINER.submit(self._refine_worker, gen, dict(self._focus))
+
+    def _refine_worker(self, gen: int, focus: dict[int, np.ndarray]) -> None:
+        for slot, rows in focus.items():
+            with self._lock:
+                if gen != self._refine_gen or slot >= len(self._clouds):
+                    return
+                c = self._clouds[slot]
+                if c._drawn is None:
+                    continue
+                drawn = np.zeros(c.latent_map.n, bool)
+                drawn[c._drawn] = True
+                drawn[c._extra] = True
+                shown = np.zeros(c.latent_map.n, bool)
+                shown[c.rows] = True
+            todo = rows[shown[rows] & ~drawn[rows]]
+            cap = self._budget - len(c._drawn) - len(c._extra)
+            if len(todo) > cap:
+                todo = grid_rows(c._geom.indices, todo, cap)
+            order = todo[np.random.default_rng(0).permutation(len(todo))]
+            for k in range(0, len(order), CHUNK):
+                chunk = np.sort(order[k:k + CHUNK])
+                with self._lock:
+                    if gen != self._refine_gen or c not in self._clouds:
+                        return
+                    c._detail.append(chunk)
+                    self._send_all(frozenset({"clouds"}))
 
     # -------------------------------------------------------------- look
     @property
@@ -341,17 +604,16 @@ class Scene:
             repaint = background != "keep" and background != self._background
             if repaint:
                 self._background = None if background is None else tuple(int(v) for v in background)
+            if recolour:
+                for c in self._clouds:
+                    self._recolour_nodes(c)
             for client, handles in list(self._handles.values()):
                 try:
                     for c in self._clouds:
-                        h = handles.get(f"/maps/m{c.slot}")
-                        if h is None:
-                            continue
-                        if resize:
-                            h.point_size = c.latent_map.cell_size * self._point_scale
-                        if recolour:
-                            shown = c._shown_colors()
-                            h.colors = shown if len(shown) else shown[:1]
+                        for name, _, _ in c._nodes():
+                            h = handles.get(name)
+                            if h is not None and resize:
+                                h.point_size = c.latent_map.cell_size * self._point_scale
                     if repaint:
                         self._paint_background(client)
                     client.flush()
@@ -600,10 +862,14 @@ class Scene:
         ``overlays`` (pick highlight, selection boxes), ``camera``.
         """
         want: dict[str, Callable[[], Any]] = {}
-        shows: dict[str, _Overlay] = {}  # overlay nodes: an overlay the client shows already is not sent again
+        shows: dict[str, Any] = {}  # nodes a client shows already are not sent again (overlays, cloud nodes)
+        recolour: dict[str, tuple[MapCloud, Any]] = {}  # cloud nodes it shows with older colours
         if "clouds" in parts:
             for c in self._clouds:
-                want[f"/maps/m{c.slot}"] = (lambda c=c: self._add_cloud(client, c))
+                for name, rows, pts in c._nodes():
+                    want[name] = (lambda c=c, name=name, rows=rows, pts=pts: self._add_cloud(client, c, name, rows, pts))
+                    shows[name] = (pts if rows is None else rows, c._colver)  # the object: identity says "same"
+                    recolour[name] = (c, rows)
             if self._background is not None and client.client_id not in self._handles:
                 self._paint_background(client)  # a client that joins: the scene's background
         if "labels" in parts:
@@ -626,6 +892,14 @@ class Scene:
             for name, add in want.items():
                 if name in handles and name in shows and sent.get(name) is shows[name]:
                     continue  # e.g. a projector selection of 100k voxels is not sent again with each pick
+                if name in recolour and name in handles and isinstance(sent.get(name), tuple) \
+                        and sent[name][0] is shows[name][0]:
+                    if sent[name][1] != shows[name][1]:  # same points, older colours: only the colours go
+                        c, rows = recolour[name]
+                        col = c._node_colors(rows)
+                        handles[name].colors = col if len(col) else c._colors[:1]
+                        sent[name] = shows[name]
+                    continue
                 handles[name] = add()  # same name: viser replaces the node
                 sent.pop(name, None)
                 if name in shows:
@@ -638,12 +912,13 @@ class Scene:
             self._handles.pop(client.client_id, None)
             self._sent.pop(client.client_id, None)
 
-    def _add_cloud(self, client: Any, c: MapCloud) -> Any:
-        pts, col = c._points, c._shown_colors()
+    def _add_cloud(self, client: Any, c: MapCloud, name: str, rows: np.ndarray | None, pts: np.ndarray) -> Any:
+        """One node of ``c``: the points of map ``rows`` (None: every shown voxel) with their colours."""
+        col = c._node_colors(rows)
         if len(pts) == 0:  # viser needs at least one point; park it out of sight
             pts, col = np.full((1, 3), -1e6, np.float32), c._colors[:1]
         h = client.scene.add_point_cloud(
-            f"/maps/m{c.slot}", pts, col, position=tuple(float(v) for v in c.offset),
+            name, pts, col, position=tuple(float(v) for v in c.offset),
             point_size=c.latent_map.cell_size * self._point_scale, point_shape="square", precision="float32",
             point_shading="flat")
         share_points(h, pts)
@@ -685,9 +960,10 @@ class Viewer:
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, point_scale: float = 1.0,
-                 geometry: GeometryCache | None = None, verbose: bool = False) -> None:
+                 geometry: GeometryCache | None = None, verbose: bool = False, points: int = DEFAULT_POINTS) -> None:
         self._server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.point_scale = float(point_scale)
+        self.points = check_budget(points)  # the point budget new scenes start with (`lsm serve --points`)
         self.geometry = geometry or GeometryCache()
         self._lock = threading.Lock()
         self._clients: dict[int, tuple[str | None, Any]] = {}
@@ -803,7 +1079,7 @@ class Viewer:
     def scene(self, audience: Callable[[], Iterable[Any]] | None = None, *, gap: float = 1.0) -> Scene:
         """A new :class:`Scene`; without ``audience`` it is shown to every client, present and future."""
         s = Scene(audience or self.all_clients, geometry=self.geometry, point_scale=self.point_scale,
-                  cameras=self.latest_camera, gap=gap)
+                  cameras=self.latest_camera, gap=gap, points=self.points)
         if audience is None:
             with self._lock:
                 self._broadcast.append(s)

@@ -95,6 +95,24 @@ export function renderLegend(leg) {
   }
   if (leg.colour_by === "gt" && items.length > 14) html += `<div class="li"><span class="n">+ ${items.length - 14} more labels</span></div>`;
   if (leg.note) html += `<div class="note">${esc(leg.note)}</div>`;
+  html += '<div class="li points" id="points-status"></div>';
   el.innerHTML = html;
   el.dataset.colourBy = leg.colour_by;
+  renderPoints(leg.points || UI.points);
+}
+
+/** The point budget's line in the legend: "showing 500,000 of 2,500,000 voxels (overview)" when
+the view draws a subsample; its data attributes carry the numbers (tests read them). */
+export function renderPoints(p) {
+  if (p) UI.points = p;
+  const el = $("#points-status");
+  if (!el || !p) return;
+  el.dataset.shown = p.shown; el.dataset.total = p.total; el.dataset.overview = p.overview ? "1" : "0";
+  el.textContent = p.overview
+    ? `showing ${fmtInt(p.shown)} of ${fmtInt(p.total)} voxels (overview${p.detail ? `, ${fmtInt(p.detail)} refined` : ""})`
+    : "";
+  el.title = p.overview
+    ? `The map has more voxels than the point budget (${fmtInt(p.budget)}): the view draws a subsample that keeps every label and every match, refined where you look. Picking and counts use every voxel.`
+    : `Every voxel is drawn (point budget ${fmtInt(p.budget)})`;
+  el.classList.toggle("hidden", !p.overview);
 }

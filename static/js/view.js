@@ -2,8 +2,8 @@
 camera presets and look (shading, RGB tint, point size, background). */
 
 import { api, viewerSrc } from "./api.js";
-import { UI, emit, updateHash } from "./store.js";
-import { renderLegend } from "./legend.js";
+import { UI, emit, on, updateHash } from "./store.js";
+import { renderLegend, renderPoints } from "./legend.js";
 import { $, $$, debounce, esc, fmtInt, toast, busy } from "./util.js";
 
 /** How a height-cut mode is labelled (presentation only; the modes come from the schema). */
@@ -52,6 +52,7 @@ export async function setView() {
     if (r.query) emit("result", { result: r.query, legend: false });
     if (r.legend) renderLegend(r.legend);
     if (r.cut) renderCut(r.cut);
+    loadStyle();
     updateHash();
     emit("view", r);
   } catch (e) { toast(e.message); }
@@ -78,14 +79,30 @@ export function loadViewer(cam) {
   f.src = viewerSrc(cam);
 }
 
-/** Change the 3D view's look (any of point_scale, shaded, background, rgb_tint) and show it. */
+/** Show a style answer in the view options (and the point budget's status line). */
+function showStyle(r) {
+  $("#shaded").checked = r.shaded; $("#rgb-tint").checked = r.rgb_tint;
+  $("#point-size").value = r.point_scale; $("#background").value = r.background || "#ffffff";
+  if (r.points) {
+    const sel = $("#point-budget"), v = String(r.points.budget);
+    if (![...sel.options].some((o) => o.value === v)) sel.add(new Option(fmtInt(r.points.budget), v));
+    sel.value = v;
+    renderPoints(r.points);
+  }
+}
+
+/** Change the 3D view's look (any of point_scale, shaded, background, rgb_tint, points) and show it. */
 export async function setStyle(body) {
   try {
     const r = await api("POST", "/api/view/style", body);
-    $("#shaded").checked = r.shaded; $("#rgb-tint").checked = r.rgb_tint;
-    $("#point-size").value = r.point_scale; $("#background").value = r.background || "#ffffff";
+    showStyle(r);
     if ("rgb_tint" in body && r.legend) renderLegend(r.legend);
   } catch (e) { toast(e.message); }
+}
+
+/** The view options and the point status as the server has them (start-up, after a height cut). */
+export async function loadStyle() {
+  try { showStyle(await api("GET", "/api/view/style")); } catch (e) { /* the next change shows it */ }
 }
 const setSizeSoon = debounce(() => setStyle({ point_scale: Number($("#point-size").value) }), 150);
 
@@ -114,7 +131,7 @@ export async function setCut(body) {
     body = { mode: $("#cut-mode").value };
     if (body.mode === "height") body.z = Number($("#cut-z").value);
   }
-  try { renderCut(await api("POST", "/api/view/cut", body)); updateHash(); } catch (e) { toast(e.message); }
+  try { renderCut(await api("POST", "/api/view/cut", body)); updateHash(); loadStyle(); } catch (e) { toast(e.message); }
 }
 const setCutSoon = debounce(() => setCut(), 200);
 
@@ -133,6 +150,9 @@ export function bindView() {
   $("#rgb-tint").addEventListener("change", () => setStyle({ rgb_tint: $("#rgb-tint").checked }));
   $("#point-size").addEventListener("input", setSizeSoon);
   $("#background").addEventListener("change", () => setStyle({ background: $("#background").value }));
+  $("#point-budget").addEventListener("change", () => setStyle({ points: Number($("#point-budget").value) }));
+  on("result", () => loadStyle());  // a query's matches change what the budget draws: the status line follows
+  loadStyle();
   $("#cut-mode").addEventListener("change", () => setCut());
   $("#cut-z").addEventListener("input", () => { $("#cut-value").textContent = `${Number($("#cut-z").value).toFixed(2)} m`; setCutSoon(); });
   $$("[data-cam]").forEach((b) => b.addEventListener("click", async () => {

@@ -37,12 +37,15 @@ class StyleRequest(BaseModel):
     shaded: bool | None = Field(None, description="voxels lit by their neighbours' occupancy")
     background: str | None = Field("keep", description="#rrggbb, or null for the default (white)")
     rgb_tint: bool | None = Field(None, description="non-matches (and TN) scaled by their RGB brightness")
+    points: int | None = Field(None, description="point budget: at most this many voxels drawn per map (an overview "
+                                                 "subsample beyond it, refined where the view looks)")
 
 
-@router.post("/view/style", summary="The 3D view's look: point size, shading, background, RGB-tinted non-matches")
+@router.post("/view/style", summary="The 3D view's look: point size, shading, background, RGB-tinted non-matches, "
+                                   "point budget")
 def set_style(req: StyleRequest, session: MutableDep) -> dict:
     return session.set_style(point_scale=req.point_scale, shaded=req.shaded, background=req.background,
-                             rgb_tint=req.rgb_tint)
+                             rgb_tint=req.rgb_tint, points=req.points)
 
 
 @router.get("/view/style", summary="The 3D view's look")
