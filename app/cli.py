@@ -15,14 +15,17 @@ import sys
 COMMANDS = ["info", "query", "importers", "samples", "eval", "figure", "serve"]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every sub-command, or of ``command`` alone: `lsm info` then imports only
+    app/commands/info.py and what it needs (no query, samples or server code: describing a map
+    takes a fraction of a second); `lsm --help` and an unknown name import them all."""
     p = argparse.ArgumentParser(prog="lsm", description="LSM Inspector: evaluate and explore latent semantic maps.")
     from backend import __version__
 
     p.add_argument("--version", action="version", version=f"lsm-inspector {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
+    for name in [command] if command in COMMANDS else COMMANDS:
         try:
             mod = importlib.import_module(f"app.commands.{name}")
         except ModuleNotFoundError as e:
@@ -33,12 +36,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _command(argv: list[str]) -> str | None:
+    """The sub-command named by ``argv`` (its first argument that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     from backend.errors import LSMError
 
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

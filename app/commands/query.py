@@ -47,7 +47,7 @@ def run(args) -> int:
         raise LSMError("expected a .npy or .ply output file", path=out, field="--out")
     if out is not None:
         check_target(out, field="--out", probe=True)  # a bad output path fails before the work, not after it
-    m = load_map(probe(args.map))
+    m = load_map(probe(args.map), mmap=True)  # features mapped from the file: no copy, pages shared with the cache
     enc = resolve_encoder(m, args.encoder, force=args.force_encoder)
     res = query.run(m, params, enc, force_encoder=args.force_encoder)
     if tp.mode == "labels" and m.labels is None:

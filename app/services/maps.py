@@ -209,7 +209,9 @@ class MapCatalogue:
                 m = self._alive.get(map_id)
             if m is None:
                 try:
-                    m = read_map(probe(info.path))  # probed again only if the file changed since start-up
+                    # probed again only if the file changed since start-up; features memory-mapped (the
+                    # pages are the page cache's: a background eval of the same file shares them)
+                    m = read_map(probe(info.path), mmap=True)
                 except LSMError:
                     with self.lock:
                         self._broken.add(map_id)

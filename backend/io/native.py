@@ -76,8 +76,7 @@ def write_map_chunks(path: str | Path, *, indices: np.ndarray, features: Iterabl
 
     Each block is checked as it arrives (shape (k, ``dim``), finite; at least one non-zero row in
     all), the per-voxel arrays as the reader checks them (unique indices, label ids in the label
-    set, the frame); anything wrong is an :class:`LSMError` and nothing is published. The label
-    counts are stored as the ``label_counts`` attribute, so describing the map never reads a dataset.
+    set, the frame); anything wrong is an :class:`LSMError` and nothing is published.
     """
     path = Path(path)
     meta = meta or MapMeta()
@@ -101,10 +100,9 @@ def write_map_chunks(path: str | Path, *, indices: np.ndarray, features: Iterabl
             if v.shape != (n, *SHAPES[name]):
                 raise LSMError(f"expected shape {(n, *SHAPES[name])}, got {v.shape}", path=path, field=name)
             arrays[name] = v.astype(dt, copy=False)
-    counts = None
     if "labels" in arrays:
         try:
-            counts = get_label_set(meta.label_set).counts(arrays["labels"])
+            get_label_set(meta.label_set).counts(arrays["labels"])  # ids within the label set
         except LSMError as e:
             raise LSMError(e.detail, path=path, field=e.field) from None
     with atomic_path(path) as tmp:
@@ -122,8 +120,6 @@ def write_map_chunks(path: str | Path, *, indices: np.ndarray, features: Iterabl
             a["simulated"] = bool(meta.simulated)
             a["extra"] = json.dumps(clean(meta.extra), sort_keys=True)  # numpy values and NaN allowed
             a["created_by"] = f"lsm-inspector {__version__}"
-            if counts is not None:
-                a["label_counts"] = json.dumps(counts)
             h.create_dataset("indices", data=indices.astype(np.int32))
             f = h.create_dataset("features", shape=(n, int(dim)), dtype=dtype)
             s, nonzero = 0, False
@@ -254,7 +250,9 @@ def read_header(path: str | Path) -> MapHeader:
 
 def read_label_counts(path: str | Path) -> dict[str, int]:
     """Voxels per ground-truth label name (as :meth:`LatentMap.label_counts`), read from the labels
-    dataset alone (no feature is read); {} for a map without labels."""
+    dataset alone (no feature is read); {} for a map without labels. The labels are 2 bytes per
+    voxel (5 MB, a few milliseconds, for 2.5M voxels), so they are counted, never trusted from a
+    stored summary: an id outside the label set is refused as read_map refuses it."""
     path = Path(path)
     h = _open(path)
     try:

@@ -1,0 +1,145 @@
+"""Real-size maps (issue 9), on small files: header reads never touch the features, the streaming
+writer gives the same file as write_map and refuses what a reader would, and mapped and
+in-memory reads give the same query results and metrics (`lsm query` and the server map features)."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from app.cli import main
+from backend.errors import LSMError
+from backend.io import read_header, read_label_counts, read_map, write_map
+from backend.io.native import write_map_chunks
+from backend.latent_map import LatentMap, MapMeta
+from backend.metrics.queryability import confusion_metrics
+from backend import query
+from backend.query import QueryParams
+from tests._server import make_room_map
+
+
+def _rchar() -> int:
+    """Bytes this process has read through read()/pread() so far (page cache or not)."""
+    for line in open("/proc/self/io"):
+        if line.startswith("rchar:"):
+            return int(line.split()[1])
+    raise RuntimeError("no rchar in /proc/self/io")
+
+
+def _big_features_map(tmp_path, *, n=10_000, d=1024) -> tuple:
+    """A map with 40 MB of float32 features (above the probe child's 16 MB read cap)."""
+    rng = np.random.default_rng(0)
+    idx = np.stack(np.unravel_index(rng.choice(40 ** 3, n, replace=False), (40,) * 3), 1)
+    m = LatentMap(idx, rng.standard_normal((n, d)).astype(np.float32), 0.05, labels=rng.integers(1, 40, n),
+                  meta=MapMeta(method="test", encoder="minilm", scene="big"))
+    return write_map(m, tmp_path / "big.lsm.h5"), m
+
+
+def _poison_features(path) -> None:
+    """Overwrite every feature byte in place with NaN (0xFF...): any read of a feature value is refused."""
+    with h5py.File(path, "r") as h:
+        off, nbytes = h["features"].id.get_offset(), h["features"].id.get_storage_size()
+    with open(path, "r+b") as f:
+        f.seek(off)
+        for s in range(0, nbytes, 1 << 20):
+            f.write(b"\xff" * min(1 << 20, nbytes - s))
+
+
+def test_header_reads_never_touch_the_feature_dataset(tmp_path, capsys):
+    p, m = _big_features_map(tmp_path)
+    feature_bytes = m.features.nbytes
+    before = _rchar()
+    h, counts = read_header(p), read_label_counts(p)
+    header_bytes = _rchar() - before
+    assert h.n_voxels == m.n and counts == m.label_counts()
+    assert header_bytes < feature_bytes / 50, header_bytes  # attributes and shapes: kilobytes, not 40 MB
+    before = _rchar()
+    read_map(p)
+    assert _rchar() - before >= feature_bytes  # the measure sees a feature read when there is one
+
+    _poison_features(p)  # the features can no longer be read; the header still can
+    assert read_header(p) == h and read_label_counts(p) == counts
+    before = _rchar()
+    assert main(["info", str(p), "--json"]) == 0
+    assert _rchar() - before < feature_bytes / 50
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_voxels"] == m.n and info["dim"] == 1024 and info["labels"] == counts
+    for mmap in (False, True):
+        with pytest.raises(LSMError) as e:
+            read_map(p, mmap=mmap)
+        assert e.value.field == "features" and len(str(e.value).splitlines()) == 1 and "NaN" in str(e.value)
+    assert main(["query", str(p), "sofa", "--mode", "threshold"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "big.lsm.h5" in err and "features" in err
+
+
+def test_streaming_writer_gives_the_file_write_map_gives(tmp_path):
+    p, m = _big_features_map(tmp_path, n=3000, d=64)
+    blocks = (m.features[s:s + 777] for s in range(0, m.n, 777))  # blocks of any size, in row order
+    q = write_map_chunks(tmp_path / "chunks.lsm.h5", indices=m.indices, features=blocks, dim=m.dim,
+                         dtype=m.features.dtype, cell_size=m.cell_size, origin=m.origin, meta=m.meta, labels=m.labels)
+    assert q.read_bytes() == p.read_bytes()
+
+    def bad(features, **kw):
+        target = tmp_path / "bad.lsm.h5"
+        with pytest.raises(LSMError) as e:
+            write_map_chunks(target, indices=m.indices, features=features, dim=m.dim, dtype=np.float32,
+                             cell_size=0.05, **kw)
+        assert not target.exists() and not list(tmp_path.glob(".bad*"))  # nothing published, no temporary left
+        return e.value
+
+    nan = m.features[:1000].copy()
+    nan[10, 3] = np.nan
+    assert bad([m.features[:1000], nan]).field == "features"
+    assert "expected N=3000" in str(bad([m.features[:1000]]))
+    assert bad([np.zeros((3000, 64), np.float32)]).field == "features"
+    dup = m.indices.copy()
+    dup[1] = dup[0]
+    with pytest.raises(LSMError) as e:
+        write_map_chunks(tmp_path / "dup.lsm.h5", indices=dup, features=[m.features], dim=64, dtype=np.float32,
+                         cell_size=0.05)
+    assert e.value.field == "indices"
+    assert bad([m.features], labels=np.full(3000, 99)).field == "labels"
+
+
+MODES = [QueryParams("sofa", mode="vlmaps"), QueryParams("sofa", mode="threshold", threshold=0.3),
+         QueryParams("sofa", mode="segmentation"), QueryParams("place to sit", mode="vlmaps", negatives="labels")]
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_mapped_and_in_memory_reads_give_the_same_results(tmp_path, minilm, dtype, capsys):
+    p = make_room_map(tmp_path / "room.lsm.h5")
+    if dtype == np.float32:  # the same room with float32 features
+        r = read_map(p)
+        p = write_map(LatentMap(r.indices, r.features.astype(np.float32), r.cell_size, r.origin, r.labels,
+                                r.instances, r.rgb, None, r.meta), tmp_path / "room32.lsm.h5")
+    mem, mapped = read_map(p), read_map(p, mmap=True)
+    assert isinstance(mapped.features, np.memmap) and not isinstance(mem.features, np.memmap)
+    assert mapped.features.dtype == dtype and np.array_equal(mem.norms, mapped.norms)
+    for params in MODES:
+        a, b = query.run(mem, params, minilm), query.run(mapped, params, minilm)
+        assert np.array_equal(a.mask, b.mask) and np.array_equal(a.scores, b.scores), params.mode
+        assert a.n_matches > 0
+        truth = query.resolve_truth(mem, a.text, query.TruthParams(mode="labels", labels=("sofa", "chair")))
+        ma = confusion_metrics(a.mask, truth.truth, truth.evaluated)
+        mb = confusion_metrics(b.mask, truth.truth, truth.evaluated)
+        assert ma == mb and (ma["tp"] > 0 or params.text != "sofa")
+        # `lsm query` maps the file: its answer is the in-memory one
+        assert main(["query", str(p), params.text, "--mode", params.mode, "--json", "--gt", "sofa,chair",
+                     *(["--threshold", "0.3"] if params.mode == "threshold" else []),
+                     *(["--negatives", "labels"] if params.negatives == "labels" else [])]) == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["n_matches"] == a.n_matches and doc["metrics"]["tp"] == ma["tp"] and doc["metrics"]["fp"] == ma["fp"]
+
+
+def test_the_server_maps_the_features(tmp_path):
+    from app.services.maps import MapCatalogue
+
+    p = make_room_map(tmp_path / "room.lsm.h5")
+    cat = MapCatalogue([p])
+    m = cat.get(cat.first_id)
+    assert isinstance(m.features, np.memmap) and not m.features.flags.writeable
+    assert np.array_equal(np.asarray(m.features), read_map(p).features)
