@@ -1,7 +1,8 @@
 """`lsm info MAP [--json]`: what a map holds, from its header and labels (its features are never read).
 
 The file is opened in a killable child first (``backend.io.probe``): a corrupt one could hang the
-HDF5 library.
+HDF5 library. Nothing here imports model or query code (the CLI imports only this command), so the
+answer takes the same fraction of a second for a 1 MB and a 10 GB map.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ import json
 
 from backend.io import read_header, read_label_counts
 from backend.io.probe import probe
-from backend.resolution import feature_bits
 
 
 def register(sub) -> None:
@@ -34,7 +34,7 @@ def run(args) -> int:
     print(f"  method    {info['method']}")
     print(f"  encoder   {info['encoder']} ({info['dim']}-d, {h.dtype})")
     print(f"  voxels    {info['n_voxels']:,} at {info['cell_size']:g} m"
-          f"  ({feature_bits(h.n_voxels, h.dim, h.dtype) / 8 / 2**20:.1f} MiB of features)")
+          f"  ({h.feature_bytes / 2**20:.1f} MiB of features)")
     print(f"  origin    {', '.join(f'{x:.3f}' for x in info['origin'])} m")
     if info["labels"]:
         top = sorted(info["labels"].items(), key=lambda kv: -kv[1])

@@ -1,16 +1,17 @@
-"""Map I/O: the native format (``native``) and the importers of other formats (``importers``)."""
+"""Map I/O: the native format (``native``) and the importers of other formats (``importers``).
+
+The importers (and torch, which the OpenScene one needs) are imported from ``backend.io.importers``
+by the code that converts files, never here: describing a map (`lsm info`) loads no model code."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from ..errors import LSMError
-from .importers import IMPORTERS, get_importer, import_openscene, import_vlmaps
-from .native import SUFFIX, MapHeader, read_header, read_label_counts, read_map, write_map
-from .torchsafe import safe_torch_load
+from .native import SUFFIX, MapHeader, read_header, read_label_counts, read_map, write_map, write_map_chunks
 
-__all__ = ["read_map", "read_header", "read_label_counts", "MapHeader", "write_map", "load_map", "find_maps", "SUFFIX",
-           "IMPORTERS", "get_importer", "import_openscene", "import_vlmaps", "safe_torch_load"]
+__all__ = ["read_map", "read_header", "read_label_counts", "MapHeader", "write_map", "write_map_chunks", "load_map",
+           "find_maps", "SUFFIX"]
 
 
 def load_map(path: str | Path, *, mmap: bool = False):

@@ -57,6 +57,11 @@ class MapHeader:
     has_weights: bool
     format_version: int
 
+    @property
+    def feature_bytes(self) -> int:
+        """Bytes of the feature matrix (N x D x item size): what reading or mapping it takes in memory."""
+        return self.n_voxels * self.dim * np.dtype(self.dtype).itemsize
+
 
 def write_map(m: LatentMap, path: str | Path, *, progress: Progress = None) -> Path:
     """Write ``m`` to ``path`` atomically (temporary name, then rename). Returns the path."""
