@@ -10,9 +10,10 @@ with a deterministic sign: the largest-magnitude loading of every component is p
 (scikit-learn's ``svd_flip`` convention for the components). Any voxel of the map, in the
 subsample or not, is then placed by the same affine map (``Projection.transform``), so a voxel
 picked in the 3D view can be marked and a region of the plane selects every voxel of the map.
-The subsample's raw feature rows are kept with the projection (``sample_features``, the map's
-dtype: 15 MB for 20k float16 rows of 384-d), so a new query's scores on the subsample
-(``Projection.cosine``) cost one small product, not a gather or a pass over the whole map.
+The subsample's unit feature rows are kept with the projection (``unit``: float32, 30 MB for
+20k rows of 384-d), so a new query's cosine scores on the subsample (``Projection.cosine``) cost
+one small product (about 3 ms), not a gather and float16 conversion (about 50 ms on this shared
+machine) or a pass over the whole map.
 
 UMAP (``method="umap"``) is an optional extra: used only when ``umap-learn`` is importable
 (:func:`available_methods`); it embeds the subsample only, so voxels outside it have no place.
@@ -114,7 +115,7 @@ class Projection:
     n_total: int  # voxels in the map
     normalise: bool = True
     fit: PCA | None = None  # PCA only: places any voxel
-    sample_features: np.ndarray | None = None  # (S, D) the subsample's raw feature rows, the map's dtype
+    unit: np.ndarray | None = None  # (S, D) float32 the subsample's feature rows scaled to unit length
     timing: dict = field(default_factory=dict)
     _all: np.ndarray | None = None
 
@@ -129,13 +130,12 @@ class Projection:
         f = np.asarray(features, np.float32)
         return self.fit.transform(unit_rows(f) if self.normalise else f)
 
-    def cosine(self, unit_query: np.ndarray, inv_norms: np.ndarray) -> np.ndarray:
-        """(S,) float32 cosine of the subsample's rows with a unit query vector (D,): ``LatentMap.cosine``
-        on those rows only (``inv_norms`` is the map's, of every row)."""
-        if self.sample_features is None:
+    def cosine(self, unit_query: np.ndarray) -> np.ndarray:
+        """(S,) float32 cosine of the subsample's rows with a unit query vector (D,): ``LatentMap.cosine`` on
+        those rows only (to float32 rounding; zero rows give 0)."""
+        if self.unit is None:
             raise LSMError("this projection keeps no subsample features", field="features")
-        d = np.asarray(self.sample_features, np.float32) @ np.asarray(unit_query, np.float32)
-        return (d * inv_norms[self.rows]).astype(np.float32)
+        return self.unit @ np.asarray(unit_query, np.float32)
 
     def all_xy(self, dot: Callable[[np.ndarray], np.ndarray], inv_norms: np.ndarray | None) -> np.ndarray:
         """(N, 2) coordinates of every voxel, computed once from the map's blocked ``dot`` (raw features
@@ -160,10 +160,10 @@ def project(features: np.ndarray, rows: np.ndarray, *, method: str = "pca", seed
         raise LSMError("the umap method needs the optional package umap-learn (pip install umap-learn); "
                        "pca works without it", field="method")
     t0 = time.perf_counter()
-    raw = np.asarray(features[rows])
-    x = np.asarray(raw, np.float32)
+    x = np.asarray(features[rows], np.float32)
+    unit = unit_rows(x)
     if normalise:
-        x = unit_rows(x)
+        x = unit
     t1 = time.perf_counter()
     fit = None
     if method == "pca":
@@ -176,7 +176,7 @@ def project(features: np.ndarray, rows: np.ndarray, *, method: str = "pca", seed
                        ).fit_transform(x).astype(np.float32)
     t2 = time.perf_counter()
     return Projection(method, int(seed), np.asarray(rows, np.int64), np.ascontiguousarray(xy, np.float32),
-                      int(n_total if n_total is not None else len(features)), normalise, fit, raw,
+                      int(n_total if n_total is not None else len(features)), normalise, fit, unit,
                       {"gather_ms": (t1 - t0) * 1e3, "fit_ms": (t2 - t1) * 1e3})
 
 

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
@@ -134,6 +135,19 @@ def test_projection_api(dash, maps):
         assert np.allclose(s["scores"], slot.cosine(m)[p["rows"]], atol=2e-4)
         assert s["match"] == slot.result.mask[p["rows"]].astype(int).tolist()
 
+        # asked for as a query is sent (after = the token shown): the answer is the new query's scores, and a
+        # request for the current token waits for the next result
+        assert s["token"] > 0 and s["n_matches_map"] == int(slot.result.mask.sum())
+        with ThreadPoolExecutor(1) as ex, httpx.Client(base_url=dash.url, timeout=120, headers=c.headers) as c2:
+            ahead = ex.submit(lambda: c2.get("/api/projection/scores", params={"after": s["token"]}).json())
+            time.sleep(0.5)
+            assert not ahead.done()  # no new result yet: it waits
+            c.post("/api/query", json={"text": "floor", "mode": "threshold", "threshold": 0.3})
+            got = ahead.result(timeout=60)
+        assert got["query"] == "floor" and got["token"] not in (0, s["token"])
+        assert got == {**c.get("/api/projection/scores").json(), "timing_ms": got["timing_ms"]}
+        slot = dash.services.sessions.peek(c.headers["X-LSM-Session"]).slots[0]
+
         # every voxel's place, as float32 bytes in row order (the page marks a pick from them)
         assert p["coordinates"] is True
         r = c.get("/api/projection/coordinates")
@@ -224,6 +238,7 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     submit_query(page, "floor")
     page.wait_for_function(f"document.querySelector('#projection-card').dataset.seq !== '{seq}'", timeout=30_000)
     assert card("data-updated") == "recoloured" and card("data-path") == "restyle" and card("data-requests") == "1"
+    assert card("data-scores") == "ahead"  # asked for as the query was sent, not after its answer
     trace = page.evaluate("(() => { const t = document.getElementById('proj-plot').data[0];"
                           " return [t.name, t.marker.color.length, t.x.length]; })()")
     assert "floor" in trace[0] and trace[1] == trace[2] > 0

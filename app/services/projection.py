@@ -9,7 +9,10 @@ keys. The panel's payloads are functions of a :class:`~app.services.session.Sess
   legend in the one palette (``LabelSet.colors``), and a line saying what was projected;
 - ``scores``: only the current query's cosine scores and mask of the subsample (what a new query
   changes), so a recolour never resends the coordinates; computed on the subsample's rows only
-  (not the whole map's cosine, which the query panels compute at the same moment);
+  (not the whole map's cosine, which the query panels compute at the same moment). With
+  ``after`` (the ``token`` of the result the page shows) it waits for the next result: the page
+  asks when it sends a query, and the scores are ready the moment the query's result exists,
+  before its answer reaches the page (no second round trip after it);
 - ``coordinates``: every voxel's place in the plane (PCA), float32 bytes, fetched once by the page
   so that a pick in 3D is marked without a request (``locate`` for the rest);
 - ``locate``: where a voxel (a pick in the 3D view) falls in the plane;
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import threading
 import time
+import weakref
 from collections import OrderedDict
 from typing import Any, Sequence
 
@@ -39,6 +43,8 @@ from .inspect import selection_summary
 
 MAX_SIZE = 100_000  # largest subsample a request may ask for (the page draws every point)
 MAX_VERTICES = 1000  # vertices of a selection polygon
+WAIT_S = 60.0  # longest a scores request waits for the next query result (``after``)
+POLL_S = 0.005
 MAX_COORDINATES = 2_000_000  # largest map whose every voxel's place the page may fetch (16 MB of float32)
 DECIMALS = 4  # coordinates and scores are sent rounded (the plot needs no more)
 
@@ -52,6 +58,23 @@ class Projections:
         self._lock = threading.Lock()
         self._cache: OrderedDict[tuple, Projection] = OrderedDict()
         self._key_locks: dict[tuple, threading.Lock] = {}
+        self._tokens: dict[int, tuple[weakref.ref, int]] = {}  # id(result) -> (the result, its token)
+        self._next_token = 1
+
+    def token(self, result: Any) -> int:
+        """A number naming a query result (a session's ``slot.result``) while it lives: a new query or
+        threshold move makes a new result object, so a new token; 0 for no result."""
+        if result is None:
+            return 0
+        with self._lock:
+            got = self._tokens.get(id(result))
+            if got is not None and got[0]() is result:
+                return got[1]
+            for k in [k for k, (ref, _) in self._tokens.items() if ref() is None]:
+                del self._tokens[k]
+            t, self._next_token = self._next_token, self._next_token + 1
+            self._tokens[id(result)] = (weakref.ref(result), t)
+            return t
 
     def get(self, map_id: str, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE) -> tuple[Projection, bool]:
         """(projection, whether it came from the cache) of map ``map_id``."""
@@ -132,31 +155,47 @@ def view(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0
     return out
 
 
-def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE) -> dict:
-    """GET /api/projection/scores: the current query's cosine scores and mask on the subsample (409 without a query).
-
-    The scores are ``Projection.cosine`` (``LatentMap.cosine`` on the subsample's rows, kept with
-    the projection): a new query's recolour costs one product of 20k rows, not a pass over the
-    whole map, and does not wait for the query panels' own pass.
-    """
-    t0 = time.perf_counter()
-    # a snapshot without the session lock: a query replaces ``s.slots`` and a threshold move ``slot.result``
-    # whole (one assignment each), so these references are consistent; the lock is held meanwhile by the
-    # query panels' pass over the whole map, which the recolour would otherwise wait for
+def _current(s: Any) -> tuple[Any, Any]:
+    """(main slot, its result) of session ``s`` without the session lock: a query replaces ``s.slots`` and a
+    threshold move ``slot.result`` whole (one assignment each), so the two references are consistent; the
+    lock is held meanwhile by the query itself and by the query panels' pass over the whole map."""
     slots = s.slots
     slot = slots[0] if slots else None
-    res = slot.result if slot is not None else None
+    return slot, (slot.result if slot is not None else None)
+
+
+def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE,
+           after: int | None = None) -> dict:
+    """GET /api/projection/scores: the current query's cosine scores and mask on the subsample (409 without a
+    query). With ``after``: those of the first result whose token differs from ``after`` (waiting up to
+    WAIT_S for it, 408 past that), so a page that asks as it sends a query gets its scores at once.
+
+    The scores are ``Projection.cosine`` (the subsample's unit rows, kept with the projection, times
+    the query's unit text embedding): a new query's recolour costs one product of 20k rows, not a
+    pass over the whole map, and does not wait for the query panels' own pass.
+    """
+    t0 = time.perf_counter()
+    slot, res = _current(s)
+    if after is not None:
+        while projections.token(res) == after or res is None:
+            if time.perf_counter() - t0 > WAIT_S:
+                raise LSMError(f"no new query result within {WAIT_S:.0f} s", field="after", status=408)
+            time.sleep(POLL_S)
+            slot, res = _current(s)
+    waited = time.perf_counter() - t0
     if res is None:
         raise LSMError("no query yet: run a query first", status=409)
     map_id, tq, mask, text = slot.map_id, slot.tq, res.mask, res.text
-    m = projections.catalogue.get(map_id)
     p, _ = projections.get(map_id, method=method, seed=seed, size=size)
-    sc = p.cosine(tq, m.inv_norms)
+    sc = p.cosine(tq)
     lo, hi = (float(v) for v in np.percentile(sc, [1, 99])) if len(sc) else (0.0, 1.0)
-    return clean({"map_id": map_id, "query": text, "score_name": "cosine similarity", "n_sample": int(len(p.rows)),
-                  "scores": _rounded(sc), "match": mask[p.rows].astype(np.uint8).tolist(),
-                  "range": [lo, hi if hi > lo else lo + 1e-6], "n_matches": int(mask[p.rows].sum()),
-                  "timing_ms": {"total": (time.perf_counter() - t0) * 1e3}})
+    out = clean({"map_id": map_id, "query": text, "token": projections.token(res), "score_name": "cosine similarity",
+                 "n_sample": int(len(p.rows)), "range": [lo, hi if hi > lo else lo + 1e-6],
+                 "n_matches": int(mask[p.rows].sum()), "n_matches_map": int(mask.sum())})
+    # the two long lists are finite by construction (zero rows score 0): not walked by clean()
+    out["scores"], out["match"] = _rounded(sc), mask[p.rows].astype(np.uint8).tolist()
+    out["timing_ms"] = {"waited": waited * 1e3, "total": (time.perf_counter() - t0 - waited) * 1e3}
+    return out
 
 
 def coordinates(projections: Projections, s: Any, *, method: str = "pca", seed: int = 0, size: int = DEFAULT_SIZE
@@ -255,5 +294,5 @@ def row_selection(m: LatentMap, rows: np.ndarray, *, map_ids: Sequence[str], nam
     return clean(out)
 
 
-__all__ = ["MAX_COORDINATES", "MAX_SIZE", "Projections", "coordinates", "describe", "locate", "region_rows", "row_selection",
+__all__ = ["MAX_COORDINATES", "MAX_SIZE", "WAIT_S", "Projections", "coordinates", "describe", "locate", "region_rows", "row_selection",
            "scores", "select", "view"]

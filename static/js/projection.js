@@ -6,7 +6,10 @@ a lasso or box in the plot selects every voxel of the map inside that region (PO
 under the view counts them); a voxel picked in 3D is marked in the plot (`pick` events).
 
 A new query only fetches the subsample's scores (/api/projection/scores), never the coordinates,
-and restyles the drawn points' colours (Plotly.restyle) instead of redrawing the plot. After the
+and restyles the drawn points' colours (Plotly.restyle) instead of redrawing the plot. The scores
+are asked for as the query is sent (`query-sent`; `after` = the token of the scores shown): the
+server answers as soon as the new result exists, so they are in the page when the query's answer
+arrives and the recolour makes no request after it. After the
 first draw, every voxel's place (PCA places them all) is fetched once as float32 bytes
 (/api/projection/coordinates), so a voxel picked in 3D is marked from the pick event alone, with
 no request. On the software-WebGL page the 3D view's frames hold the main thread for 0.3-1 s each:
@@ -15,7 +18,8 @@ every request the panel waits for is a chance to wait behind one, so an update m
 The last update is on the card, for the tests and the time line: data-update-ms (its time in the
 page: request + redraw), data-path (how it was drawn: "react" = a new plot, "restyle" = only the
 colours or points changed, "mark" = the pick mark moved), data-requests (API requests it made),
-data-done-at (when it ended, ms since the epoch). Nothing is fetched or drawn while the plot is
+data-done-at (when it ended, ms since the epoch), data-scores (the last scores: "ahead" = asked for
+with the query, "after" = asked for after its answer). Nothing is fetched or drawn while the plot is
 off screen (at least half of it must show).
 */
 
@@ -30,7 +34,10 @@ const P = { data: null, scores: null, by: "gt", method: "pca", pick: null, loadi
   selRev: 0, clearSel: false, visible: false, dirty: null, pickEvent: null,
   all: null,      // Float32Array (2N): every voxel's place, in map row order (null until fetched, or for UMAP)
   drawn: null,    // what the plot's traces are ("<map>|<method>|<shape>"): a recolour of the same shape restyles
-  nreq: 0 };      // API requests of the update under way
+  nreq: 0,        // API requests of the update under way
+  token: null,    // the server's token of the result whose scores the page holds (0: none yet; null: unknown)
+  ahead: null,    // {after, sent, promise} of the scores asked for while a query runs
+  answer: null }; // the last query answer ("result" event): what asked-ahead scores must belong to
 
 /** Work for the plot runs only while it is on screen (a tab that never scrolls to the projector asks the
  * server for nothing and draws nothing: a drawn plot slowed the page's other updates on software WebGL).
@@ -92,7 +99,7 @@ export async function loadProjection() {
   let d;
   try { d = await timed("GET", `/api/projection?method=${P.method}`); } catch (e) { P.loading = null; note(e.message); return; }
   if (P.loading !== want) return;  // a newer request is on its way
-  P.data = d; P.scores = null; P.pick = null; P.all = null;
+  P.data = d; P.scores = null; P.pick = null; P.all = null; P.token = null; P.ahead = null;
   $("#proj-desc").textContent = d.description + (d.explained ? ` · PC1 ${fmt(100 * d.explained[0], 1)}%, PC2 ${fmt(100 * d.explained[1], 1)}% of the variance` : "");
   fillMethods(d);
   if (P.by !== "gt" && UI.lastQuery && UI.lastQuery.query) await fetchScores();
@@ -144,7 +151,30 @@ function ensureLoaded(mapId) {
 }
 
 async function fetchScores() {
-  try { P.scores = await timed("GET", `/api/projection/scores?method=${P.method}`); } catch (e) { P.scores = null; note(e.message); }
+  const ahead = P.ahead;
+  P.ahead = null;
+  if (ahead) {  // asked for as the query was sent: usually here already
+    const r = await ahead.promise.catch(() => null);
+    const want = P.answer && P.answer.slots && P.answer.slots[0];  // the answer being drawn: the same result?
+    if (r && r.token !== ahead.after && P.data && r.map_id === P.data.map_id && want
+        && r.query === want.text && r.n_matches_map === want.n_matches) {
+      P.scores = r; P.token = r.token; P.nreq = 1; P.requestMs = performance.now() - ahead.sent;
+      P.serverMs = r.timing_ms ? r.timing_ms.total : null;
+      $("#projection-card").dataset.scores = "ahead";
+      return;
+    }
+  }
+  $("#projection-card").dataset.scores = "after";
+  try { P.scores = await timed("GET", `/api/projection/scores?method=${P.method}`); P.token = P.scores.token; }
+  catch (e) { P.scores = null; P.token = e.status === 409 ? 0 : null; note(e.message); }
+}
+
+/** A query is being sent: ask for its scores now (the server waits for its result), if they will be drawn. */
+function askAhead() {
+  if (!P.visible || !P.data || P.by === "gt" || P.token == null || P.busy || !window.Plotly) return;
+  const after = P.token;
+  P.ahead = { after, sent: performance.now(), promise: api("GET", `/api/projection/scores?method=${P.method}&after=${after}`) };
+  P.ahead.promise.catch(() => {});  // a failed query: the recolour (if any) asks again
 }
 
 /** What the traces of the current colouring are: "gt" (one per label), "plain", "score" (one, coloured by
@@ -224,7 +254,7 @@ async function recolour() {
   if (!P.data) return loadProjection();
   const t0 = performance.now();
   P.nreq = 0;
-  if (P.by !== "gt") await fetchScores();
+  if (P.by !== "gt") { P.busy = true; try { await fetchScores(); } finally { P.busy = false; } }
   const el = $("#" + PLOT), shape = shapeOf();
   if (!el.data || P.clearSel || P.drawn !== drawnKey() || (shape !== "score" && shape !== "match")) return draw(t0, "recoloured");
   const s = P.scores, d = P.data;
@@ -295,12 +325,15 @@ export function bindProjection() {
   $("#proj-method").addEventListener("change", (e) => { P.method = e.target.value; whenVisible("load"); });
   const el = $("#" + PLOT);
   on("result", ({ result, moved }) => {
+    P.answer = result;
+    if (P.by === "gt" || !P.visible) P.token = null;  // its scores are not fetched now: the token is stale
     if (!P.data || (result && result.main_id && result.main_id !== P.data.map_id)) { ensureLoaded(result && result.main_id); return; }
     // a new query clears the tab's selection: so does the plot (redrawn only if it has one, or shows scores)
     if (!moved && hasSelection()) { P.selRev += 1; P.clearSel = true; }
     if (P.by !== "gt" || P.clearSel) whenVisible("recolour");
   });
   on("view", () => ensureLoaded(UI.mainId));
+  on("query-sent", askAhead);
   // plotly's own events, once the plot exists
   const hook = () => {
     if (!el.on) { setTimeout(hook, 300); return; }

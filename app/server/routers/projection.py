@@ -1,7 +1,9 @@
 """The embedding projector: a 2D projection of the tab's main map, its query scores, a voxel's place, a selection.
 
 GETs only read (the projection is computed on first request and cached, shared by every tab);
-the selection is a POST (it changes the tab's 3D view).
+the selection is a POST (it changes the tab's 3D view). The projection and the scores (lists of
+20k numbers) are answered as JSONResponse of the service's JSON-ready dicts: FastAPI's own
+encoder walks every number in Python first, a few times the work of the scores themselves.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from typing import Annotated, Literal, Optional
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query, Response
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.projection import DEFAULT_SIZE, METHODS
@@ -39,14 +42,17 @@ class ProjectionSelectionRequest(BaseModel):
 
 @router.get("/projection", summary="The main map's voxel features projected to 2D (a seeded subsample; cached)")
 def projection(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
-               size: Size = DEFAULT_SIZE) -> dict:
-    return P.view(services.projections, session, method=method, seed=seed, size=size)
+               size: Size = DEFAULT_SIZE) -> JSONResponse:
+    return JSONResponse(P.view(services.projections, session, method=method, seed=seed, size=size))
 
 
 @router.get("/projection/scores", summary="The current query's cosine scores and mask on the projection's subsample")
 def projection_scores(session: ShownDep, services: ServicesDep, method: Method = "pca", seed: Seed = 0,
-                      size: Size = DEFAULT_SIZE) -> dict:
-    return P.scores(services.projections, session, method=method, seed=seed, size=size)
+                      size: Size = DEFAULT_SIZE,
+                      after: Annotated[Optional[int], Query(ge=0, description=(
+                          "the token of the result the page shows: wait (up to a minute) for the next one, "
+                          "e.g. of the query being sent; 0 = no result yet"))] = None) -> JSONResponse:
+    return JSONResponse(P.scores(services.projections, session, method=method, seed=seed, size=size, after=after))
 
 
 @router.get("/projection/coordinates", response_class=Response,
