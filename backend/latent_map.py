@@ -84,6 +84,7 @@ class LatentMap:
         self._norms: np.ndarray | None = None
         self._inv_norms: np.ndarray | None = None
         self._grid: tuple | None = None  # see _index
+        self._fastpath = None  # backend/query/fastpath.py: the basis of this map, once made
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
         self.cell_size = float(self.cell_size)
         if self.validate:

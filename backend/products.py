@@ -171,32 +171,9 @@ def dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = np.empty((n,) + v.shape[1:], np.float32)
     if out.size == 0:
         return out
-    k = 1 if v.ndim == 1 else v.shape[1]
-    nat = _native_for(features)
-    if nat is not None and k > NATIVE_MAX_K:
-        if nat.mm16 is not None:
-            return _native_gemm(nat, features, v)
-        nat = None
+    nat = _native_kernel(features, v)
     if nat is not None:
-        a, lda = features.ctypes.data, features.strides[0] // features.itemsize
-        po = out.ctypes.data
-        rows = _native_rows(features)
-        if k == 1:
-            mv = nat.mv16 if features.dtype == np.float16 else nat.mv32
-            pw = v.ctypes.data
-
-            def job(s: int, e: int) -> None:
-                mv(a, lda, pw, po, s, e, d)
-        else:
-            wt = np.ascontiguousarray(v.T)  # (K, D): each column of v contiguous
-            pw = wt.ctypes.data
-            mk = nat.mk16 if features.dtype == np.float16 else nat.mk32
-
-            def job(s: int, e: int) -> None:
-                tmp = _buffer(1, d)  # held while the kernel writes into it
-                mk(a, lda, pw, po, s, e, d, k, tmp.data_ptr())
-        _run_blocks(n, rows, job)
-        return out
+        return _native_dot(nat, features, v, out)
     vt, ot = torch.from_numpy(v), torch.from_numpy(out)
     rows_of = _torch_rows(features)
     rows = _block_rows(features)
@@ -211,6 +188,78 @@ def dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
             mul(buf, vt, out=ot[s:e])
     _run_blocks(n, rows, job)
     return out
+
+
+
+def _native_kernel(features: np.ndarray, v: np.ndarray, *, any_size: bool = False) -> _Kernels | None:
+    """The native kernels :func:`dot` uses for ``features @ v``, or None when it uses torch (a small
+    map, no compiler, or more than NATIVE_MAX_K columns without the AVX-512 GEMM)."""
+    nat = _native_for(features, any_size=any_size)
+    k = 1 if v.ndim == 1 else v.shape[1]
+    if nat is not None and k > NATIVE_MAX_K and nat.mm16 is None:
+        return None
+    return nat
+
+
+def _native_dot(nat: _Kernels, features: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``features @ v`` into ``out`` with the native kernels. Every output value is one row's sum
+    in a fixed order that depends on D and K only (not on the row's position or its block), which
+    is what makes :func:`dot_rows` exact."""
+    n, d = features.shape
+    k = 1 if v.ndim == 1 else v.shape[1]
+    if k > NATIVE_MAX_K:
+        return _native_gemm(nat, features, v, out=out)
+    a, lda = features.ctypes.data, features.strides[0] // features.itemsize
+    po = out.ctypes.data
+    rows = _native_rows(features)
+    if k == 1:
+        mv = nat.mv16 if features.dtype == np.float16 else nat.mv32
+        pw = v.ctypes.data
+
+        def job(s: int, e: int) -> None:
+            mv(a, lda, pw, po, s, e, d)
+    else:
+        wt = np.ascontiguousarray(v.T)  # (K, D): each column of v contiguous
+        pw = wt.ctypes.data
+        mk = nat.mk16 if features.dtype == np.float16 else nat.mk32
+
+        def job(s: int, e: int) -> None:
+            tmp = _buffer(1, d)  # held while the kernel writes into it
+            mk(a, lda, pw, po, s, e, d, k, tmp.data_ptr())
+    _run_blocks(n, rows, job)
+    return out
+
+
+def row_independent(features: np.ndarray, k: int) -> bool:
+    """Whether :func:`dot` of ``features`` with ``k`` columns computes every row on its own in a
+    fixed order (the native kernels), so :func:`dot_rows` gives exactly its values."""
+    return _native_kernel(features, np.empty((features.shape[1], k) if k > 1 else features.shape[1],
+                                             np.float32)) is not None
+
+
+def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+    """``dot(features, v)[rows]``, bit for bit, reading only those rows; None where :func:`dot`
+    is not row-independent (:func:`row_independent`: then only the full product gives its values).
+
+    The rows are gathered into a contiguous block and multiplied by the same native kernel with
+    the same right-hand side as the full product would use (docs/methods.md §3.3).
+    """
+    v = np.ascontiguousarray(v, dtype=np.float32)
+    nat = _native_kernel(features, v)
+    if nat is None:
+        return None
+    rows = np.asarray(rows, dtype=np.int64)
+    out = np.empty((len(rows),) + v.shape[1:], np.float32)
+    if out.size == 0:
+        return out
+    sub = np.take(features, rows, axis=0)
+    return _native_dot(nat, sub, v, out)
+
+
+def parallel_blocks(n: int, rows: int, job) -> None:
+    """``job(start, stop)`` over row blocks of ``rows`` rows, spread over the product workers (each
+    runs torch single-threaded); for the chunked passes of backend/query/fastpath.py."""
+    _run_blocks(n, rows, job)
 
 
 def row_norms(features: np.ndarray) -> np.ndarray:
@@ -409,14 +458,15 @@ def _native_selftest(ker: _Kernels) -> bool:
     return True
 
 
-def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int | None = None) -> np.ndarray:
+def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int | None = None,
+                 out: np.ndarray | None = None) -> np.ndarray:
     """features @ v (D, K) with the AVX-512 GEMM kernel, row blocks over the workers."""
     n, d = features.shape
     k = v.shape[1]
     kp = -(-k // 16) * 16
     wp = np.zeros((d, kp), np.float32)
     wp[:, :k] = v
-    out = np.empty((n, k), np.float32)
+    out = np.empty((n, k), np.float32) if out is None else out
     a, lda = features.ctypes.data, features.strides[0] // features.itemsize
     pw, po = wp.ctypes.data, out.ctypes.data
     rb = max(_NATIVE_GEMM_MR, NATIVE_GEMM_BUF_BYTES // (4 * d))
@@ -432,9 +482,10 @@ def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int |
     return out
 
 
-def _native_for(features: np.ndarray) -> _Kernels | None:
-    """The native kernels if they apply to this matrix (large enough, rows of contiguous values)."""
-    if features.size < NATIVE_MIN_VALUES or features.dtype not in (np.float16, np.float32):
+def _native_for(features: np.ndarray, *, any_size: bool = False) -> _Kernels | None:
+    """The native kernels if they apply to this matrix (large enough unless ``any_size``, rows of
+    contiguous values)."""
+    if (features.size < NATIVE_MIN_VALUES and not any_size) or features.dtype not in (np.float16, np.float32):
         return None
     st = features.strides
     if st[1] != features.itemsize or st[0] <= 0 or st[0] % features.itemsize or not features.dtype.isnative:

@@ -10,6 +10,9 @@
 - ``relevancy``: LERF-style r = min_n exp(s_q/T) / (exp(s_q/T) + exp(s_n/T)); mask = r >= cutoff.
 
 Zero feature vectors have similarity 0 with everything and are never predicted as any label.
+Masks of threshold, vlmaps and segmentation on large maps come from the exact fast path
+(backend/query/fastpath.py, docs/methods.md §3.3); their scores are computed by the full product
+when first read (``QueryResult.scores``).
 A new mode is one :func:`register_mode` call with its options (names of backend/query/options.py
 entries); the CLI, the server and the page pick it up from the registry.
 """
@@ -23,6 +26,7 @@ import numpy as np
 from ..encoders import TextEncoder, cache_id, embed_texts
 from ..labels import get_templates, readable
 from ..latent_map import LatentMap
+from .fastpath import applies as fast_applies, argmax_columns, best_mask, positive_mask, threshold_mask
 from .options import POSTPROCESS_OPTIONS
 from .params import DEFAULT_MODE, QueryParams
 from .postprocess import postprocess
@@ -40,17 +44,21 @@ def _segmentation(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams,
     if cache is not None:
         hit = cache.query(m, text, encoder, p.templates, p.candidates)
         if hit is not None:
-            return Scored(hit.scores, hit.mask, predicted=hit.predicted)
+            return Scored(lambda: hit.scores, hit.mask, predicted=hit.predicted)
     lab = label_of(m, text, p.candidates)
     if lab is None and p.unlisted == "empty":
         return _empty(m)
     extra = [] if lab is not None else [text]
-    pred, cos = segment(m, encoder, templates=p.templates, extra=extra, candidates=p.candidates, force_encoder=True,
-                        return_scores=True)
-    col = label_candidates(m, p.candidates)[0].index(lab) if not extra else cos.shape[1] - 1
+    pred = segment(m, encoder, templates=p.templates, extra=extra, candidates=p.candidates, force_encoder=True)
     target = lab if not extra else -2
-    others = np.delete(cos, col, axis=1)
-    return Scored(cos[:, col] - others.max(axis=1), pred == target, predicted=pred)
+
+    def scores() -> np.ndarray:
+        cos = segment(m, encoder, templates=p.templates, extra=extra, candidates=p.candidates, force_encoder=True,
+                      return_scores=True)[1]
+        col = label_candidates(m, p.candidates)[0].index(lab) if not extra else cos.shape[1] - 1
+        return cos[:, col] - np.delete(cos, col, axis=1).max(axis=1)
+
+    return Scored(scores, pred == target, predicted=pred)
 
 
 def _segment_once(m: LatentMap, encoder: TextEncoder, p: QueryParams, texts: list[str], cache) -> None:
@@ -71,7 +79,10 @@ def _at_threshold(scores: np.ndarray, tau: float, m: LatentMap) -> np.ndarray:
 
 
 def _threshold(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache) -> Scored:
-    s = m.cosine(embed_texts(encoder, [text], p.templates)[0])
+    t = embed_texts(encoder, [text], p.templates)[0]
+    if fast_applies(m):
+        return Scored(lambda: m.cosine(t), threshold_mask(m, t, lambda s: _at_threshold(s, p.threshold, m)))
+    s = m.cosine(t)
     return Scored(s, _at_threshold(s, p.threshold, m))
 
 
@@ -93,21 +104,40 @@ def _vlmaps(m: LatentMap, text: str, encoder: TextEncoder, p: QueryParams, cache
             return _empty(m)
         col = ids.index(lab) if lab is not None else len(names)
         texts = names + ([] if lab is not None else [text]) + ["other"]
+    fast = fast_applies(m, 1 if p.negatives == "other" and p.similarity != "raw-dot" else len(texts))
     if p.similarity == "raw-dot":  # the reference code: unrenormalised template means, raw dot products
-        d = m.dot(raw_template_means(encoder, texts, p.templates).T)
-        s = d[:, col] - np.delete(d, col, axis=1).max(axis=1)
-        raw = np.argmax(d, axis=1) == col  # ties go to the first candidate (a zero feature vector: the first)
+        v = raw_template_means(encoder, texts, p.templates).T
+
+        def scores() -> np.ndarray:
+            d = m.dot(v)
+            return d[:, col] - np.delete(d, col, axis=1).max(axis=1)
+        if fast:
+            raw = argmax_columns(m, v) == col
+        else:
+            d = m.dot(v)
+            scores = d[:, col] - np.delete(d, col, axis=1).max(axis=1)
+            raw = np.argmax(d, axis=1) == col  # ties go to the first candidate (a zero feature vector: the first)
     elif p.negatives == "other":
         tq, to = embed_texts(encoder, texts, p.templates)
         # cos(f,q) > cos(f,o)  <=>  f.(q - o) > 0 : one matrix-vector product on raw features
-        d = m.dot(tq - to)
-        s = d * m.inv_norms
-        raw = (d > 0) & (m.norms > 0)
+        w = tq - to
+        if fast:
+            scores, raw = (lambda: m.dot(w) * m.inv_norms), positive_mask(m, w)
+        else:
+            d = m.dot(w)
+            scores, raw = d * m.inv_norms, (d > 0) & (m.norms > 0)
     else:
-        c = m.cosine(embed_texts(encoder, texts, p.templates).T)
-        s = c[:, col] - np.delete(c, col, axis=1).max(axis=1)
-        raw = (s > 0) & (m.norms > 0)  # argmax is q (ties are not q)
-    return Scored(s, postprocess(m, raw, p.postprocess), raw_mask=raw)
+        v = embed_texts(encoder, texts, p.templates).T
+
+        def scores() -> np.ndarray:
+            c = m.cosine(v)
+            return c[:, col] - np.delete(c, col, axis=1).max(axis=1)
+        if fast:
+            raw = best_mask(m, v, col)
+        else:
+            scores = scores()
+            raw = (scores > 0) & (m.norms > 0)  # argmax is q (ties are not q)
+    return Scored(scores, postprocess(m, raw, p.postprocess), raw_mask=raw)
 
 
 def raw_template_means(encoder: TextEncoder, texts: list[str], templates: str) -> np.ndarray:

@@ -20,7 +20,12 @@ from .options import OPTIONS, option
 
 @dataclass
 class QueryResult:
-    """Scores and mask of one query on one map."""
+    """Scores and mask of one query on one map.
+
+    ``scores`` may be given as a function: it is then called (once, thread-safely) when the scores
+    are first read, so a caller that needs the mask and counts only never pays for the full product
+    the scores need (the masks of the fast path, backend/query/fastpath.py, docs/methods.md §3.3).
+    """
 
     text: str
     mode: str
@@ -36,9 +41,30 @@ class QueryResult:
         return int(self.mask.sum())
 
 
+_SCORES_LOCK = threading.Lock()
+
+
+def _get_scores(self) -> np.ndarray:
+    s = self.__dict__["_scores"]
+    if callable(s):
+        with _SCORES_LOCK:
+            s = self.__dict__["_scores"]
+            if callable(s):
+                s = self.__dict__["_scores"] = np.asarray(s(), dtype=np.float32)
+    return s
+
+
+def _set_scores(self, value) -> None:
+    self.__dict__["_scores"] = value if callable(value) else np.asarray(value, dtype=np.float32)
+
+
+QueryResult.scores = property(_get_scores, _set_scores, doc="(N,) float32 scores, computed when first read")
+
+
 @dataclass(frozen=True)
 class Scored:
-    """What a mode computes: per-voxel ``scores``, the ``mask``, and mode-specific extras."""
+    """What a mode computes: per-voxel ``scores`` (an array, or a function computing it when first
+    read), the ``mask``, and mode-specific extras."""
 
     scores: np.ndarray
     mask: np.ndarray
@@ -86,7 +112,7 @@ class QueryMode:
         (text,) = check_texts([params.text])
         check_compatible(m.meta.encoder, m.dim, encoder, force=force_encoder, map_name=str(m.path or m.name))
         out = self.compute(m, text, encoder, params, cache)
-        return QueryResult(text, self.name, np.asarray(out.scores, dtype=np.float32), out.mask, self.score_name,
+        return QueryResult(text, self.name, out.scores, out.mask, self.score_name,
                            raw_mask=out.raw_mask, predicted=out.predicted, options=params.options_of(self.options))
 
     def prepare_map(self, m: LatentMap, params, encoder: TextEncoder, texts, *, cache=None) -> None:

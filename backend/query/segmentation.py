@@ -19,6 +19,7 @@ import numpy as np
 from ..encoders import TextEncoder, cache_id, check_compatible, check_texts, embed_texts
 from ..labels import candidate_ids
 from ..latent_map import LatentMap
+from .fastpath import applies as fast_applies, argmax_columns
 from .registry import QueryResult
 
 SCORE_NAME = "cos(q) - max cos(other labels)"
@@ -52,6 +53,10 @@ def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extr
     texts = names + list(extra)
     cand_ids = np.array(ids + [-2 - k for k in range(len(extra))], dtype=np.int16)
     t = embed_texts(encoder, texts, templates)
+    if not return_scores and fast_applies(m, len(texts)):  # the same argmax (docs/methods.md §3.3)
+        pred = cand_ids[argmax_columns(m, t.T)]
+        pred[m.norms == 0] = -1
+        return pred
     d = m.dot(t.T)
     pred = cand_ids[np.argmax(d, axis=1)]
     pred[m.norms == 0] = -1

@@ -1,0 +1,191 @@
+"""The exact low-rank fast path (backend/query/fastpath.py, docs/methods.md §3.3): its masks and
+predicted labels equal the full product's bit for bit, and its cache follows the map's file."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from backend import LatentMap, MapMeta
+from backend.encoders import TableEncoder
+from backend.io import read_map, write_map
+from backend.labels import mpcat40
+from backend.query import PostProcess, QueryParams, fastpath, run
+
+N, D = 4096, 256  # 1M values: the native kernels apply (their size limit), the test stays small
+NAMES = list(mpcat40().names) + ["other"]
+
+
+@pytest.fixture(autouse=True)
+def _always(monkeypatch, tmp_path):
+    monkeypatch.setenv("LSM_FASTPATH", "always")  # the size condition off: small maps take the fast path
+    monkeypatch.setenv("LSM_CACHE_DIR", str(tmp_path / "cache"))
+
+
+def _grid(n: int) -> np.ndarray:
+    side = int(np.ceil(n ** (1 / 3)))
+    return np.stack(np.unravel_index(np.arange(n), (side,) * 3), 1).astype(np.int32)
+
+
+def _table(tmp_path, vectors: np.ndarray) -> TableEncoder:
+    path = tmp_path / "t.npz"
+    np.savez(path, texts=np.array(NAMES), vectors=vectors.astype(np.float32))
+    return TableEncoder(str(path))
+
+
+def _low_rank(dtype, *, seed=0, n=N, d=D, rank=20, noise=0.02):
+    """Clustered features in a rank-``rank`` subspace plus small full-rank noise, label vectors near
+    the cluster centres: most voxels are decided by the low-rank product alone."""
+    rng = np.random.default_rng(seed)
+    U = np.linalg.qr(rng.standard_normal((d, rank)))[0]
+    centres = rng.standard_normal((len(NAMES), rank))
+    lab = rng.integers(1, 41, n)
+    f = (centres[lab] + 0.7 * rng.standard_normal((n, rank))) @ U.T + noise * rng.standard_normal((n, d))
+    f *= rng.uniform(0.5, 2, (n, 1))
+    vec = centres @ U.T + 0.1 * rng.standard_normal((len(NAMES), d))
+    return f.astype(dtype), vec / np.linalg.norm(vec, axis=1, keepdims=True), lab
+
+
+def _map(f, lab=None, enc_id="table:t.npz") -> LatentMap:
+    return LatentMap(_grid(len(f)), f, 0.05, labels=None if lab is None else lab.astype(np.int16),
+                     meta=MapMeta(encoder=enc_id))
+
+
+def _both(m, params, enc, monkeypatch):
+    """The result of ``params`` with the fast path and with the full product."""
+    fast = run(m, params, enc)
+    stats = fastpath.last_stats()
+    monkeypatch.setenv("LSM_FASTPATH", "0")
+    full = run(m, params, enc)
+    monkeypatch.setenv("LSM_FASTPATH", "always")
+    return fast, full, stats
+
+
+QUERIES = [QueryParams("sofa", mode="threshold", threshold=0.3), QueryParams("wall", mode="threshold", threshold=0.05),
+           QueryParams("sofa", mode="vlmaps", postprocess=PostProcess(where="none")),
+           QueryParams("chair", mode="vlmaps", negatives="labels", postprocess=PostProcess(where="none")),
+           QueryParams("chair", mode="vlmaps", negatives="labels", similarity="raw-dot",
+                       postprocess=PostProcess(where="none")),
+           QueryParams("bed", mode="vlmaps"), QueryParams("table", mode="segmentation")]
+
+
+def _check_all(m, enc, monkeypatch) -> list:
+    out = []
+    for q in QUERIES:
+        fast, full, st = _both(m, q, enc, monkeypatch)
+        assert st.rows == m.n, q  # the fast path ran
+        assert np.array_equal(fast.mask, full.mask), q
+        if full.raw_mask is not None:
+            assert np.array_equal(fast.raw_mask, full.raw_mask), q
+        if full.predicted is not None:
+            assert np.array_equal(fast.predicted, full.predicted), q
+        assert np.array_equal(fast.scores, full.scores), q  # computed by the full product when read
+        out.append(st)
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_low_rank_masks_equal_the_full_product_and_few_rows_are_rechecked(tmp_path, monkeypatch, dtype):
+    f, vec, lab = _low_rank(dtype)
+    f[::97] = 0  # zero rows
+    enc = _table(tmp_path, vec)
+    m = _map(f, lab)
+    stats = _check_all(m, enc, monkeypatch)
+    assert fastpath.basis(m).rank < 64
+    assert stats[-1].fraction < 0.05  # segmentation of clustered features: the low-rank product decides
+    assert stats[0].fraction < 0.2
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_full_rank_random_features(tmp_path, monkeypatch, dtype):
+    rng = np.random.default_rng(1)
+    f = rng.standard_normal((N, D)).astype(dtype)
+    vec = rng.standard_normal((len(NAMES), D))
+    enc = _table(tmp_path, vec / np.linalg.norm(vec, axis=1, keepdims=True))
+    stats = _check_all(_map(f), enc, monkeypatch)
+    assert max(s.fraction for s in stats) > 0.5  # nothing to gain here: most rows are recomputed, still exact
+
+
+def test_duplicated_rows_and_exact_ties(tmp_path, monkeypatch):
+    """Two label vectors that differ only where the features are 0 give bit-identical products:
+    argmax goes to the first, 'strictly best' is False, for every duplicated row alike."""
+    f, vec, lab = _low_rank(np.float32, seed=2)
+    f[:, 0] = 0
+    f[N // 2:] = f[: N // 2]  # every row twice
+    chair, sofa = NAMES.index("chair"), NAMES.index("sofa")
+    vec[sofa] = vec[chair]
+    vec[sofa, 0] = -vec[chair, 0] - 0.0  # the same norm; differs only in dimension 0, where every feature is 0
+    assert vec[sofa, 0] != vec[chair, 0]
+    m = _map(f, lab)
+    enc = _table(tmp_path, vec)
+    d = m.dot(vec[[chair, sofa]].astype(np.float32).T)
+    assert np.array_equal(d[:, 0], d[:, 1])  # the constructed ties are exact
+    _check_all(m, enc, monkeypatch)
+    seg = run(m, QueryParams("sofa", mode="segmentation"), enc)
+    assert not seg.mask.any()  # sofa ties with chair, which comes first
+    labels = run(m, QueryParams("chair", mode="vlmaps", negatives="labels", postprocess=PostProcess(where="none")),
+                 enc)
+    assert not labels.raw_mask.any()  # chair is never strictly best: sofa ties with it
+    for fn in (lambda: fastpath.argmax_columns(m, vec[[chair, sofa]].astype(np.float32).T),):
+        assert not fn().any()
+
+
+def test_threshold_at_the_cut_and_zero_rows(tmp_path, monkeypatch):
+    """A threshold set to a voxel's own cosine (the tie of s >= tau) and all-zero rows."""
+    f, vec, _ = _low_rank(np.float16, seed=3)
+    f[10:50] = 0
+    m = _map(f)
+    t = vec[NAMES.index("sofa")].astype(np.float32)
+    s = m.cosine(t)
+    for tau in (float(s[7]), float(np.float32(s[7]) + np.float32(1e-7)), 0.0):
+        fast = fastpath.threshold_mask(m, t, lambda x: x >= tau)
+        assert np.array_equal(fast, s >= tau)
+    assert not fastpath.positive_mask(m, t)[10:50].any()
+    assert np.array_equal(fastpath.positive_mask(m, t), (m.dot(t) > 0) & (m.norms > 0))
+
+
+def test_cache_follows_the_file(tmp_path, monkeypatch):
+    f, vec, lab = _low_rank(np.float32, seed=4)
+    enc = _table(tmp_path, vec)
+    path = tmp_path / "m.lsm.h5"
+    write_map(_map(f, lab), path)
+    q = QueryParams("sofa", mode="threshold", threshold=0.3)
+
+    def fresh():
+        m = read_map(path)
+        fast, full, _ = _both(m, q, enc, monkeypatch)
+        assert np.array_equal(fast.mask, full.mask)
+        return fastpath.basis(m).source
+
+    assert fresh() == "built"
+    assert fresh() == "cache"  # a new process (a new map object) reuses it
+    files = sorted((tmp_path / "cache" / "fastpath").iterdir())
+    assert [p.suffix for p in files] == [".json", ".npy"]
+    # the file changes (new content, new mtime): the old cache no longer matches
+    g = f.copy()
+    g[:100] *= -1
+    write_map(_map(g, lab), path)
+    assert fresh() == "built"
+    assert fresh() == "cache"
+    # a corrupt cache (bytes changed in the middle of the coordinates) is rebuilt, never trusted
+    npy = max((tmp_path / "cache" / "fastpath").glob("*.npy"), key=os.path.getmtime)
+    raw = bytearray(npy.read_bytes())
+    mid = len(raw) // 2
+    raw[mid:mid + 8] = bytes(8)
+    npy.write_bytes(bytes(raw))
+    assert fresh() == "built"
+    # a truncated one too
+    npy.write_bytes(npy.read_bytes()[:1000])
+    assert fresh() == "built"
+
+
+def test_a_cache_of_other_rows_fails_the_spot_check(tmp_path, monkeypatch):
+    """A cache whose key matches but whose rows are another map's is caught by the spot check."""
+    f, vec, lab = _low_rank(np.float32, seed=5)
+    m = _map(f, lab)
+    b = fastpath.basis(m, use_cache=False)
+    other = _map(np.random.default_rng(6).standard_normal((N, D)).astype(np.float32))
+    assert fastpath._spot_check(m, b)
+    assert not fastpath._spot_check(other, b)
