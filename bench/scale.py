@@ -26,8 +26,34 @@ Two sub-commands:
   label's centroid direction (with a shared "text" direction, so cosines look like CLIP's: about
   0.35 to the own label, 0.15 to others). The two 512-d maps share their centroids and table.
 
-- ``run`` (or no sub-command): measures the issue's figures (see :func:`main`).
+- ``run`` (or no sub-command): measures every figure of the issue in one run, on the maps of ``--maps DIR``
+  (e.g. the shared /tmp/scale) or on maps it generates into a temporary folder and deletes after. Each
+  figure is printed as an absolute value, as a ratio to its reference and as a ratio to its limit
+  (<= 1 meets it), with the load average. The reference of a time is one read of that map's feature
+  matrix from the page cache (a second pass over its mapped bytes, summed as float32 words), measured
+  in this process just before. Sections (``--only``):
 
+  - ``info``: `lsm info` in a child process: wall time (limit 1 s) and peak RSS (limit 300 MB);
+  - ``query``: `lsm query sofa --mode M` per mode (vlmaps, threshold, segmentation) in a child process:
+    wall time (the whole command: start-up, mapping, the norms pass and the query, against the query's
+    limit of 1.5x the read: an upper bound) and peak RSS (limit 1.2x the feature bytes);
+  - ``fastpath``: in this process, on the mapped map, after one warm-up query (which builds or loads
+    the low-rank basis): each mode's query time with post-processing (limit 1.5x the read), the vlmaps
+    and threshold masks without post-processing (limit 0.35x) and their recheck fraction
+    (``backend.query.fastpath.last_stats``), and the same with ``LSM_FASTPATH=0`` (the full product);
+  - ``serve``: a real `lsm serve` (uvicorn over HTTP): time until its map is loaded and the encoder
+    ready, peak RSS of the server and of it with its children (the background eval worker) sampled
+    every 0.25 s (limit 1.2x the feature bytes), the server's query time per mode (POST /api/query,
+    second run; limit 1.5x the read);
+  - ``view`` (2.5M maps): the dashboard's 3D view in headless Chromium (``bench/dashboard.py``'s
+    ``measure_view``): first picture (limit 10 s), colours reaching the browser after a query (limit
+    300 ms after the answer);
+  - ``eval``: `lsm eval` of the 600k and 2.5M x 512 maps plus two sample maps (`lsm samples`, one house
+    at 0.05 m): time and peak RSS (limit 1.5x the largest map's feature bytes).
+
+  It holds a 7 GB map: run it alone or under the shared lock.
+
+    flock /tmp/lsm-big.lock python bench/scale.py --maps /tmp/scale [--only info,query] [--sizes 600k]
     python bench/scale.py generate --out /tmp/scale [--sizes 600k,2.5M-512,2.5M-768]
 """
 
@@ -35,8 +61,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
+import threading
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -294,21 +325,353 @@ def generate(out: Path, sizes: list[str], *, quiet: bool = False) -> dict[str, P
     return done
 
 
+# ====================================================================== measuring
+SECTIONS = ("info", "query", "fastpath", "serve", "view", "eval")
+MODES = ("vlmaps", "threshold", "segmentation")
+QUERY = "sofa"
+GB = 1e9
+
+
+def load() -> str:
+    return "load " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def figure(what: str, value: float, unit: str, limit: float, *, ref: str = "") -> dict:
+    """Print one figure: its value, its reference ratio (``ref``) and its ratio to the limit."""
+    ratio = value / limit if limit else float("nan")
+    print(f"  {what:<44} {value:10.3f} {unit:<3} {ref:<22} limit {limit:9.3f} {unit:<3} -> {ratio:6.2f}x of the limit"
+          f"{'' if ratio <= 1 else '  (over)'}   [{load()}]", flush=True)
+    return {"what": what, "value": value, "unit": unit, "limit": limit, "ratio": ratio}
+
+
+def note(what: str, value: float, unit: str, ref: str = "") -> None:
+    """Print a figure the issue reports without a limit."""
+    print(f"  {what:<44} {value:10.3f} {unit:<3} {ref:<22} (no limit)   [{load()}]", flush=True)
+
+
+def read_once(path: Path) -> float:
+    """Seconds of one read of the map's feature matrix from the page cache: the mapped bytes summed
+    as float32 words in 64 MB blocks, second pass (the first brings the file into the cache)."""
+    from backend.io import read_header
+    import h5py
+
+    with h5py.File(path, "r") as h:
+        off = h["features"].id.get_offset()
+    nbytes = read_header(path).feature_bytes
+    words = np.memmap(path, dtype=np.float32, mode="r", offset=off, shape=(nbytes // 4,))
+    step = 16 << 20
+    best = float("inf")
+    for _ in range(2):
+        t = time.perf_counter()
+        for s in range(0, words.size, step):
+            words[s:s + step].sum()
+        best = min(best, time.perf_counter() - t)
+    del words
+    return best
+
+
+def _env() -> dict:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
+
+
+def run_cli(args: list[str], maps_dir: Path, *, timeout: float = 1800) -> tuple[float, int, str]:
+    """(wall seconds, peak RSS bytes, stdout) of `lsm ARGS` in a child process (GNU time's figures)."""
+    with tempfile.NamedTemporaryFile("r", suffix=".time") as tf:
+        cmd = ["/usr/bin/time", "-f", "%e %M", "-o", tf.name, sys.executable, "-m", "app.cli", *args]
+        r = subprocess.run(cmd, cwd=maps_dir, env=_env(), capture_output=True, text=True, timeout=timeout)
+        if r.returncode != 0:
+            raise RuntimeError(f"lsm {' '.join(args)} failed ({r.returncode}): {r.stderr.strip()[-400:]}")
+        wall, kb = tf.read().split()[-2:]
+    return float(wall), int(kb) * 1024, r.stdout
+
+
+def tree_rss(pid: int) -> int:
+    """Resident bytes of process ``pid`` and all its descendants (now)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) * 1024
+            for t in Path(f"/proc/{p}/task").iterdir():
+                todo.extend(int(c) for c in (t / "children").read_text().split())
+        except (OSError, ValueError):
+            pass
+    return total
+
+
+class Sampler(threading.Thread):
+    """Peak of :func:`tree_rss` of a process, sampled every 0.25 s until stopped."""
+
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.peak, self.peak_main, self._halt = pid, 0, 0, threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            self.peak = max(self.peak, tree_rss(self.pid))
+            try:
+                for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
+                    if line.startswith("VmRSS:"):
+                        self.peak_main = max(self.peak_main, int(line.split()[1]) * 1024)
+            except OSError:
+                pass
+            self._halt.wait(0.25)
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join()
+
+
+def measure_info(size: Size, path: Path, maps_dir: Path) -> list[dict]:
+    run_cli(["info", str(path)], maps_dir)  # warm: the interpreter's files in the page cache
+    wall, rss, _ = run_cli(["info", str(path)], maps_dir)
+    return [figure(f"{size.name} lsm info: time", wall, "s", 1.0),
+            figure(f"{size.name} lsm info: peak RSS", rss / 1e6, "MB", 300.0)]
+
+
+def measure_query(size: Size, path: Path, maps_dir: Path, t_read: float) -> list[dict]:
+    out = []
+    for mode in MODES:
+        wall, rss, _ = run_cli(["query", str(path), QUERY, "--mode", mode], maps_dir)
+        out.append(figure(f"{size.name} lsm query {mode}: time", wall, "s", 1.5 * t_read,
+                          ref=f"= {wall / t_read:.1f}x the read"))
+        out.append(figure(f"{size.name} lsm query {mode}: peak RSS", rss / GB, "GB", 1.2 * size.feature_bytes / GB,
+                          ref=f"= {rss / size.feature_bytes:.2f}x features"))
+    return out
+
+
+def _timed(fn, repeat: int = 2) -> tuple[float, object]:
+    best, res = float("inf"), None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        res = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, res
+
+
+def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
+    from backend.encoders import get_encoder
+    from backend.io import read_map
+    from backend.query import PostProcess, QueryParams, run
+
+    try:
+        from backend.query import fastpath
+    except ImportError:
+        fastpath = None
+    m = read_map(path, mmap=True)
+    enc = get_encoder(f"table:{path.parent / size.table}")
+    t = time.perf_counter()
+    run(m, QueryParams(QUERY, mode="threshold"), enc)  # warm-up: norms, and the basis built or loaded
+    print(f"  {size.name}: warm-up query (norms, basis) {time.perf_counter() - t:.1f} s", flush=True)
+    out = []
+    for mode in MODES:
+        dt, _ = _timed(lambda: run(m, QueryParams(QUERY, mode=mode), enc))
+        out.append(figure(f"{size.name} query {mode} (in process)", dt, "s", 1.5 * t_read,
+                          ref=f"= {dt / t_read:.2f}x the read"))
+    if fastpath is None:
+        print("  fast path: not available (backend.query.fastpath is missing)")
+        return out
+    saved = os.environ.get("LSM_FASTPATH")
+    try:
+        for mode in ("vlmaps", "threshold"):
+            p = QueryParams(QUERY, mode=mode, postprocess=PostProcess(where="none"))
+            os.environ["LSM_FASTPATH"] = "1"
+            dt, _ = _timed(lambda: run(m, p, enc))
+            st = fastpath.last_stats()
+            os.environ["LSM_FASTPATH"] = "0"
+            full, _ = _timed(lambda: run(m, p, enc))
+            out.append(figure(f"{size.name} fast path {mode} mask", dt, "s", 0.35 * t_read,
+                              ref=f"= {dt / t_read:.2f}x the read"))
+            print(f"    recheck fraction {st.fraction:.4f} ({st.rechecked:,} of {st.rows:,} rows, rank {st.rank}, "
+                  f"basis {st.basis}); full product {full:.2f} s = {full / t_read:.2f}x the read", flush=True)
+            out[-1]["recheck_fraction"] = st.fraction
+    finally:
+        if saved is None:
+            os.environ.pop("LSM_FASTPATH", None)
+        else:
+            os.environ["LSM_FASTPATH"] = saved
+    return out
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def measure_serve(size: Size, path: Path, maps_dir: Path, t_read: float, work: Path) -> list[dict]:
+    import httpx
+
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    log = open(work / f"serve-{size.name}.log", "wb")
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", str(path), "--port", str(port),
+                             "--export-dir", str(work / "exports")], cwd=maps_dir, env=_env(),
+                            stdout=log, stderr=subprocess.STDOUT)
+    sampler = Sampler(proc.pid)
+    out = []
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"lsm serve exited with {proc.returncode}; see {log.name}")
+            try:
+                st = httpx.get(url + "/api/status", timeout=10).json()
+                if st.get("ready") and st.get("maps_loaded"):
+                    break
+            except (httpx.HTTPError, ValueError):
+                pass
+            if time.perf_counter() - t0 > 900:
+                raise RuntimeError("lsm serve: map not loaded within 900 s")
+            time.sleep(0.25)
+        loaded = time.perf_counter() - t0
+        note(f"{size.name} lsm serve: map loaded", loaded, "s", f"= {loaded / t_read:.1f}x the read")
+        http = httpx.Client(base_url=url, headers={"X-LSM-Session": uuid.uuid4().hex}, timeout=600)
+        for mode in MODES:
+            times = []
+            for _ in range(2):
+                t = time.perf_counter()
+                r = http.post("/api/query", json={"text": QUERY, "mode": mode})
+                times.append(time.perf_counter() - t)
+                r.raise_for_status()
+            out.append(figure(f"{size.name} server query {mode} (2nd)", times[1], "s", 1.5 * t_read,
+                              ref=f"= {times[1] / t_read:.2f}x (1st {times[0]:.1f} s)"))
+        time.sleep(5)  # a background eval worker, if one starts, shows up in the samples
+        rss_now = tree_rss(proc.pid)
+        sampler.stop()
+        out.append(figure(f"{size.name} server peak RSS (server alone)", sampler.peak_main / GB, "GB",
+                          1.2 * size.feature_bytes / GB, ref=f"= {sampler.peak_main / size.feature_bytes:.2f}x features"))
+        out.append(figure(f"{size.name} server peak RSS (with children)", sampler.peak / GB, "GB",
+                          1.2 * size.feature_bytes / GB, ref=f"= {sampler.peak / size.feature_bytes:.2f}x features"))
+        print(f"    server tree RSS at the end {rss_now / GB:.2f} GB", flush=True)
+    finally:
+        sampler.stop()
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+    return out
+
+
+def measure_view_figures(size: Size, path: Path) -> list[dict]:
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        from dashboard import measure_view
+    except ImportError as e:
+        print(f"  3D view: not available ({e})")
+        return []
+    v = measure_view([str(path)], query=QUERY, mode="vlmaps", log=lambda s: print("  " + s, flush=True))
+    out = [figure(f"{size.name} 3D view: first picture", v["first_picture_s"], "s", 10.0,
+                  ref=f"({v.get('first_bytes', 0) / 1e6:.1f} MB sent)")]
+    out.append(figure(f"{size.name} 3D view: colours after the answer", max(0.0, v["colours_after_answer_ms"]) / 1e3,
+                      "s", 0.3, ref=f"(server {v.get('query_server_ms') or 0:.0f} ms)"))
+    print(f"    orange on screen {v['orange_after_answer_s']:.1f} s after the answer; drawn {v.get('shown')} of "
+          f"{v.get('total')}", flush=True)
+    return out
+
+
+def measure_eval(maps: dict[str, Path], maps_dir: Path, work: Path) -> list[dict]:
+    names = [n for n in ("600k", "2.5M-512") if n in maps]
+    if not names:
+        print("  eval: needs the 600k or 2.5M-512 map")
+        return []
+    samples = work / "samples"
+    t = time.perf_counter()
+    run_cli(["samples", "--houses", "1", "--cell-size", "0.05", "--out", str(samples), "--quiet"], maps_dir)
+    sample_maps = sorted(samples.glob(f"*{SUFFIX}"))[:2]
+    print(f"  eval: sample maps {', '.join(p.name for p in sample_maps)} made in {time.perf_counter() - t:.0f} s")
+    largest = max(SIZES[n].feature_bytes for n in names)
+    wall, rss, _ = run_cli(["eval", *(str(maps[n]) for n in names), *map(str, sample_maps), "--out",
+                            str(work / "eval"), "--no-figures", "--quiet"], maps_dir, timeout=3600)
+    note(f"lsm eval {'+'.join(names)}+2 samples: time", wall, "s")
+    return [figure(f"lsm eval {'+'.join(names)}+2 samples: peak RSS", rss / GB, "GB", 1.5 * largest / GB,
+                   ref=f"= {rss / largest:.2f}x largest features")]
+
+
+def run_all(maps_dir: Path | None, sizes: list[str], only: list[str], tmp_root: Path | None) -> None:
+    made = None
+    if maps_dir is None:
+        made = Path(tempfile.mkdtemp(prefix="lsm-scale-", dir=tmp_root))
+        print(f"generating {', '.join(sizes)} into {made} (deleted after)", flush=True)
+        generate(made, sizes)
+        maps_dir = made
+    work = Path(tempfile.mkdtemp(prefix="lsm-scale-work-", dir=tmp_root))
+    maps_dir = maps_dir.resolve()
+    try:
+        maps = {n: maps_dir / SIZES[n].file for n in sizes if (maps_dir / SIZES[n].file).exists()}
+        missing = [n for n in sizes if n not in maps]
+        if missing:
+            print(f"missing maps in {maps_dir}: {', '.join(missing)} (bench/scale.py generate makes them)")
+        print(f"bench/scale.py: sections {','.join(only)} on {', '.join(maps)}; {os.cpu_count()} cores; {load()}",
+              flush=True)
+        results = []
+        for name, path in maps.items():
+            size = SIZES[name]
+            t_read = read_once(path)
+            print(f"\n{name}: {size.n:,} x {size.dim} {size.dtype}, {size.feature_bytes / GB:.2f} GB of features; "
+                  f"one read from the page cache {t_read:.2f} s ({size.feature_bytes / t_read / GB:.2f} GB/s); {load()}",
+                  flush=True)
+            for section in only:
+                try:
+                    if section == "info":
+                        results += measure_info(size, path, maps_dir)
+                    elif section == "query":
+                        results += measure_query(size, path, maps_dir, t_read)
+                    elif section == "fastpath":
+                        results += measure_fastpath(size, path, t_read)
+                    elif section == "serve":
+                        results += measure_serve(size, path, maps_dir, t_read, work)
+                    elif section == "view" and size.n > 1_000_000:  # the issue's view figures are of 2.5M maps
+                        results += measure_view_figures(size, path)
+                except Exception as e:  # noqa: BLE001 - one failing figure does not stop the others
+                    print(f"  {name} {section}: FAILED ({e.__class__.__name__}: {str(e)[:300]})", flush=True)
+        if "eval" in only:
+            print("", flush=True)
+            try:
+                results += measure_eval(maps, maps_dir, work)
+            except Exception as e:  # noqa: BLE001
+                print(f"  eval: FAILED ({e.__class__.__name__}: {str(e)[:300]})", flush=True)
+        over = [r["what"] for r in results if r["ratio"] > 1]
+        print(f"\n{len(results)} figures, {len(over)} over their limit{': ' + '; '.join(over) if over else ''}; {load()}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd")
     g = sub.add_parser("generate", help="write the real-size maps and their tables")
     g.add_argument("--out", required=True, type=Path)
     g.add_argument("--sizes", default=",".join(SIZES), help=f"comma-separated subset of {', '.join(SIZES)}")
+    r = sub.add_parser("run", help="measure the issue's figures (the default)")
+    for q in (p, r):
+        q.add_argument("--maps", type=Path, default=None, help="folder with the generated maps (default: generate "
+                                                               "them into a temporary folder, deleted after)")
+        q.add_argument("--sizes", default=",".join(SIZES), help=f"comma-separated subset of {', '.join(SIZES)}")
+        q.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated subset of {', '.join(SECTIONS)}")
+        q.add_argument("--tmp", type=Path, default=None, help="where temporary folders go (default: the system's)")
     a = p.parse_args(argv)
+    names = [s.strip() for s in a.sizes.split(",") if s.strip()]
+    bad = [s for s in names if s not in SIZES]
+    if bad:
+        p.error(f"unknown size {bad[0]!r}; expected some of {', '.join(SIZES)}")
     if a.cmd == "generate":
-        names = [s.strip() for s in a.sizes.split(",") if s.strip()]
-        bad = [s for s in names if s not in SIZES]
-        if bad:
-            p.error(f"unknown size {bad[0]!r}; expected some of {', '.join(SIZES)}")
         generate(a.out, names)
         return
-    p.error("run: not built yet")
+    only = [s.strip() for s in a.only.split(",") if s.strip()]
+    if any(s not in SECTIONS for s in only):
+        p.error(f"unknown section in --only; expected some of {', '.join(SECTIONS)}")
+    run_all(a.maps, names, only, a.tmp)
 
 
 if __name__ == "__main__":
