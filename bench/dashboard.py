@@ -20,6 +20,14 @@ median <= 300 ms and p95 <= 600 ms; slider median <= 100 ms.
 
     python bench/dashboard.py [--cell-size 0.033] [--modes vlmaps,threshold,segmentation,relevancy]
                               [--keep DIR] [--synthetic N]
+
+The 3D view in a real browser (issue 9, the point budget): :func:`measure_view` serves one map, opens
+the page in headless Chromium (software WebGL) and measures the first picture (page opened -> voxels
+on screen) and, after a query typed into the page, when its colours reach the browser (the last
+websocket frame of the burst the query causes, relative to the HTTP answer the page got) and when
+orange is on screen. ``bench/scale.py`` calls it on the real-size maps:
+
+    python bench/dashboard.py --view MAP.lsm.h5 [--points N] [--query sofa] [--mode vlmaps]
 """
 
 from __future__ import annotations
@@ -152,6 +160,133 @@ def stats(xs: list[float]) -> str:
     return f"median {med:7.1f} ms   p95 {p95:7.1f} ms   min {xs[0]:6.1f}   max {xs[-1]:7.1f}   (n={len(xs)})"
 
 
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--enable-unsafe-swiftshader"]  # as tests/_server.py
+_SHOT_CSS = "body.lsm-shot .legend, body.lsm-shot .match-box, body.lsm-shot .view-help, " \
+            "body.lsm-shot .mask-warning, body.lsm-shot .busy { visibility: hidden !important; }"
+
+
+def _view_pixels(pg) -> np.ndarray:
+    import io
+
+    from PIL import Image
+
+    pg.evaluate("document.body.classList.add('lsm-shot')")
+    try:
+        png = pg.locator("#viewer").screenshot(timeout=120_000)
+    finally:
+        pg.evaluate("document.body.classList.remove('lsm-shot')")
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", mode: str = "vlmaps",
+                 encoder: str | None = None,
+                 viewport: tuple[int, int] = (1200, 800), timeout: float = 400.0, log=print) -> dict:
+    """First picture and colours-after-query of the dashboard's 3D view in headless Chromium.
+
+    ``maps``: what ``lsm serve`` would get; ``points``: the point budget (None: the default);
+    ``encoder``: as ``lsm serve --encoder`` (e.g. ``table:/tmp/scale/scale-table-512.npz``). Returns
+    ``first_picture_s`` (page opened -> more than 2,000 voxel pixels in the view), ``first_bytes``
+    (websocket bytes the browser had received by then), ``query_server_ms`` (the route's own time),
+    ``colours_after_answer_ms`` (the last websocket frame of the burst that follows the query,
+    minus the moment the page got the query's HTTP answer: negative when the colours came first),
+    ``orange_after_answer_s`` (answer -> orange on screen; screenshots of a software-WebGL view
+    are slow, so this is an upper bound), ``shown`` / ``total`` (voxels drawn / in the map) and the
+    load average. Frames and answers are timed by Chromium's own events (playwright's
+    ``framereceived`` and ``response``), on one clock.
+    """
+    from playwright.sync_api import sync_playwright
+
+    from app.server.runner import Dashboard
+
+    out: dict = {"points": points, "load_before": os.getloadavg()}
+    dash = Dashboard(maps, host="127.0.0.1", port=0, encoder=encoder)
+    if points is not None:
+        dash.viewer.points = points  # what `lsm serve --points` does
+    dash.start()
+    frames: list[tuple[float, int]] = []
+    answers: list[float] = []
+    try:
+        import httpx
+
+        t = time.perf_counter()
+        while not (st := httpx.get(dash.url + "api/status", timeout=120).json())["ready"]:
+            assert time.perf_counter() - t < timeout and not st.get("encoder_errors"), f"encoder not ready: {st}"
+            time.sleep(0.2)
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            try:
+                pg = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}).new_page()
+                pg.on("websocket", lambda ws: ws.on(
+                    "framereceived", lambda payload: frames.append((time.perf_counter(), len(payload)))))
+                pg.on("response", lambda r: answers.append(time.perf_counter())
+                      if r.request.method == "POST" and r.url.endswith("/api/query") else None)
+                t0 = time.perf_counter()
+                pg.goto(dash.url)
+                pg.wait_for_function("document.body.dataset.ready === '1'", timeout=timeout * 1000)
+                pg.add_style_tag(content=_SHOT_CSS)
+                frame = pg.locator("#viewer").element_handle().content_frame()
+                frame.wait_for_load_state()
+                # viser's notice about software WebGL and its panel are not voxels
+                frame.add_style_tag(content='[class*="mantine-Notification"], [data-floating-window] '
+                                            '{ display: none !important; }')
+                while True:
+                    ts = time.perf_counter()
+                    img = _view_pixels(pg)
+                    if (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
+                        break
+                    assert time.perf_counter() - t0 < timeout, "no picture"
+                    time.sleep(0.2)
+                out["first_picture_s"] = time.perf_counter() - t0
+                out["first_picture_shot_s"] = time.perf_counter() - ts  # the last screenshot took this long
+                out["first_bytes"] = sum(n for _, n in frames)
+                log(f"  first picture {out['first_picture_s']:.1f} s ({out['first_bytes'] / 1e6:.1f} MB over the "
+                    f"viewer's websocket)")
+                time.sleep(2.0)  # the camera's first reports and their refinements settle
+                pg.select_option("#mode", mode)
+                time.sleep(0.5)
+                pg.evaluate("document.body.dataset.queryState = 'submitted'")
+                t_req = time.perf_counter()
+                pg.fill("#query-text", query)
+                pg.press("#query-text", "Enter")
+                pg.wait_for_function("document.body.dataset.queryState === 'done'", timeout=timeout * 1000)
+                t_ans = next((a for a in answers if a > t_req), time.perf_counter())
+                lq = pg.evaluate("window.LSM.UI.lastQuery && window.LSM.UI.lastQuery.timing_ms")
+                out["query_server_ms"] = (lq or {}).get("total")
+                while True:  # the burst of frames after the request: over once the socket is quiet for 1 s
+                    ts = [f for f, _ in frames if f > t_req]
+                    if ts and time.perf_counter() - ts[-1] > 1.0:
+                        break
+                    assert time.perf_counter() - t_req < timeout, "no frames after the query"
+                    time.sleep(0.05)
+                out["colours_after_answer_ms"] = (ts[-1] - t_ans) * 1e3
+                out["query_bytes"] = sum(n for f, n in frames if f > t_req)
+                orange = np.array([255, 127, 14])
+                while True:
+                    ts = time.perf_counter()
+                    img = _view_pixels(pg)
+                    if (np.abs(img - orange).max(axis=2) <= 18).sum() >= 50:
+                        break
+                    assert time.perf_counter() - t_ans < timeout, "no orange"
+                    time.sleep(0.1)
+                out["orange_after_answer_s"] = time.perf_counter() - t_ans
+                out["orange_shot_s"] = time.perf_counter() - ts
+                sty = httpx.get(dash.url + "api/view/style", timeout=60,
+                                headers={"X-LSM-Session": pg.evaluate("window.LSM.sid")}).json()
+                out.update({k: sty.get("points", {}).get(k) for k in ("shown", "total", "budget")})
+            finally:
+                b.close()
+    finally:
+        dash.stop()
+    out["load_after"] = os.getloadavg()
+    log(f"  query: server {out['query_server_ms']} ms; colours {out['colours_after_answer_ms']:.0f} ms after the "
+        f"answer ({out['query_bytes'] / 1e6:.2f} MB); orange on screen {out['orange_after_answer_s']:.1f} s after it; "
+        f"drawn {out.get('shown')} of {out.get('total')}; load {out['load_before']} -> {out['load_after']}")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cell-size", type=float, default=0.033, help="cell size of the sample house (0.033 m: ~320k voxels)")
@@ -159,7 +294,16 @@ def main() -> int:
                     help="instead of a sample house, a synthetic floor plan with this many voxels")
     ap.add_argument("--modes", default="vlmaps,threshold,segmentation,relevancy")
     ap.add_argument("--keep", default=None, help="folder to keep the generated map in (reused when present)")
+    ap.add_argument("--view", default=None, metavar="MAP", help="measure the 3D view in Chromium on MAP instead")
+    ap.add_argument("--points", type=int, default=None, help="with --view: the point budget (default: the server's)")
+    ap.add_argument("--query", default="sofa", help="with --view: the query typed into the page")
+    ap.add_argument("--mode", default="vlmaps", help="with --view: its mode")
+    ap.add_argument("--encoder", default=None, help="with --view: as lsm serve --encoder (table:/path/file.npz)")
     args = ap.parse_args()
+    if args.view:
+        print(f"3D view of {args.view} in headless Chromium (points={args.points or 'default'}):")
+        print(measure_view([args.view], points=args.points, query=args.query, mode=args.mode, encoder=args.encoder))
+        return 0
 
     import httpx
 

@@ -120,3 +120,60 @@ def test_shaded_view_controls_and_png(page, dash, maps):
     cols = _house(both[..., :3], (32, 32, 32))[40:].any(axis=0)
     assert cols[:200].sum() > 40 and cols[200:].sum() > 40, (cols[:200].sum(), cols[200:].sum())
     Image.fromarray(both.astype(np.uint8)).save(ARTIFACTS / "20_view_compare.png")
+
+
+def test_point_budget_overview_and_a_height_cut_refines_it(page, dash, maps):
+    """Issue 9: a tab's point budget below the room's voxels draws an overview (the legend says so),
+    and a height cut that leaves fewer voxels than the budget draws every one of them again."""
+    camera_preset(page, "top")
+    r = call(dash, page, "POST", "/api/view/cut", {"mode": "none"})
+    assert r.status_code == 200, r.text
+    page.evaluate("() => { const s = document.querySelector('#cut-mode'); s.value = 'none'; }")
+    full = wait_pixels(page, lambda img: _house(img).sum() > 2000, what="the room")
+    # the view option: a budget of 3,000 points (the room has about 10k voxels)
+    page.evaluate("() => { const s = document.querySelector('#point-budget'); s.add(new Option('3k', '3000'));"
+                  " s.value = '3000'; s.dispatchEvent(new Event('change', {bubbles: true})); }")
+    _wait(lambda: _style(dash, page)["points"]["budget"] == 3000, "budget 3000")
+    pts = _style(dash, page)["points"]
+    assert pts["overview"] and pts["shown"] <= 3000 < pts["total"], pts
+    page.wait_for_function("document.querySelector('#points-status') && "
+                           "document.querySelector('#points-status').dataset.overview === '1'", timeout=30_000)
+    text = page.inner_text("#points-status")
+    assert text == f"showing {pts['shown']:,} of {pts['total']:,} voxels (overview)", text
+    over = wait_pixels(page, lambda img: 300 < _house(img).sum() and _fill(img) < 0.9, what="the overview")
+    # a height cut at the floor leaves fewer voxels than the budget: all drawn, the status line goes
+    page.select_option("#cut-mode", "height")
+    _wait(lambda: call(dash, page, "GET", "/api/view/cut").json()["mode"] == "height", "height cut mode")
+    time.sleep(0.5)  # the page shows the answer (it sets the slider) before the slider is moved
+    page.evaluate("() => { const z = document.querySelector('#cut-z'); z.value = 0.12;"
+                  " z.dispatchEvent(new Event('input', {bubbles: true})); }")
+    _wait(lambda: not _style(dash, page)["points"]["overview"], "the cut drawn whole")
+    pts = _style(dash, page)["points"]
+    assert pts["shown"] == len(_session_cloud_rows(dash, page)) <= 3000, pts
+    page.wait_for_function("document.querySelector('#points-status').dataset.overview === '0'", timeout=30_000)
+    from PIL import Image
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    Image.fromarray(over.astype(np.uint8)).save(ARTIFACTS / "21_budget_overview.png")
+    try:
+        floor = wait_pixels(page, lambda img: _fill(img) > 0.97, what="the refined floor")
+    finally:
+        Image.fromarray(view_pixels(page).astype(np.uint8)).save(ARTIFACTS / "21_budget_cut.png")
+    assert _fill(over) < 0.9 < _fill(floor)  # the overview has holes, the floor drawn whole has none
+    Image.fromarray(full.astype(np.uint8)).save(ARTIFACTS / "21_budget_full.png")
+    call(dash, page, "POST", "/api/view/style", {"points": 500_000})
+    call(dash, page, "POST", "/api/view/cut", {"mode": "auto"})
+
+
+def _fill(img: np.ndarray) -> float:
+    """Share of voxel pixels inside the bounding box of the voxel pixels (1: no holes)."""
+    h = _house(img)
+    ys, xs = np.nonzero(h)
+    if len(xs) < 500:
+        return 0.0
+    return float(h[ys.min() + 3:ys.max() - 2, xs.min() + 3:xs.max() - 2].mean())
+
+
+def _session_cloud_rows(dash, pg) -> np.ndarray:
+    s = dash.services.sessions.peek(pg.sid)
+    return s.scene.clouds[0].rows
