@@ -10,9 +10,12 @@ Where it comes from, in order:
 3. read only: ``<folder of the first map>/_eval/<key>/``, where earlier versions wrote it, if this
    user owns it and nobody else can write it;
 4. computed in the background on first need (a POST; a read never writes), in a child process
-   (``python -m app.services.evalworker``: one compute thread, lower priority, so the dashboard
+   (``python -m app.services.evalworker``: two compute threads at nice 10, so the dashboard
    stays responsive) and written to the user's cache like `lsm eval` would (atomically, via a
-   staging folder).
+   staging folder). While it runs, the page gets the panels that are ready: the worker writes the
+   partial distinctness tables (the intra rows once every map's label sets are done, then the W2
+   pairs as blocks finish) to a private temporary folder and says so on a ``PARTIAL`` line; the
+   status of a running job carries their figures, the panels still computing as ``pending``.
 
 The page gets plotly figures made by ``app.figures`` from the tables, for the (method, encoder)
 group of the map it shows. One result for every session; its progress is a global ``job`` event.
@@ -23,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -71,12 +75,18 @@ def _empty(fig) -> bool:
     return not any(n(t) for t in fig.data)
 
 
-def figures(tables: dict, group: tuple[str, str]) -> dict[str, Any]:
-    """Plotly JSON of the four bottom panels for one (method, encoder) group."""
-    out: dict[str, Any] = {}
-    fig = F.intra_ratio_histogram(tables.get("intra") or [], simulated=False)
-    out["intra"] = {"empty": "no labels with enough voxels"} if _empty(fig) else _jsonable(fig)
-    pairs = tables.get("inter_pairs") or {}
+PENDING = {"intra": "computing the label sets…", "w2": "computing the W2 pairs…", "box": "computing the W2 pairs…",
+           "resolution": "computing the queries at each cell size…"}
+
+
+def figures(tables: dict, group: tuple[str, str], *, pending: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Plotly JSON of the four bottom panels for one (method, encoder) group; the panels in
+    ``pending`` (still being computed: a partial result) are ``{"pending": message}``."""
+    out: dict[str, Any] = {k: {"pending": PENDING[k]} for k in pending}
+    if "intra" not in out:
+        fig = F.intra_ratio_histogram(tables.get("intra") or [], simulated=False)
+        out["intra"] = {"empty": "no labels with enough voxels"} if _empty(fig) else _jsonable(fig)
+    pairs = tables.get("inter_pairs") or {} if "w2" not in out else {}
     if pairs and len(pairs.get("w2", [])):
         cols = {k: np.asarray(v) for k, v in pairs.items()}
         sel = (cols["method"] == group[0]) & (cols["encoder"] == group[1])
@@ -92,7 +102,9 @@ def figures(tables: dict, group: tuple[str, str]) -> dict[str, Any]:
     out.setdefault("w2", {"empty": msg})
     out.setdefault("box", {"empty": msg})
     res = tables.get("resolution") or []
-    if len({r.get("cell_size") for r in res}) >= 2:
+    if "resolution" in out:
+        pass
+    elif len({r.get("cell_size") for r in res}) >= 2:
         out["resolution"] = _jsonable(F.f1_vs_cell_size(res, simulated=False))
     else:
         out["resolution"] = {"empty": "the map set has a single cell size"}
@@ -117,6 +129,7 @@ class EvalPanels:
         self.result: dict | None = None
         self.process: subprocess.Popen | None = None
         self.closing = False
+        self.partial: dict | None = None  # the distinctness tables ready so far while computing (stage, tables)
         self._figs: dict[tuple, dict] = {}
 
     # ------------------------------------------------------------------ where
@@ -160,6 +173,8 @@ class EvalPanels:
                "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
         env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         errlog = tempfile.TemporaryFile(mode="w+")
+        pdir = Path(tempfile.mkdtemp(prefix="lsm-eval-partial-"))  # 0700: the partial tables of this run
+        cmd += ["--partial", str(pdir)]
         proc = subprocess.Popen(cmd + paths, stdout=subprocess.PIPE, stderr=errlog, text=True, env=env, cwd=str(REPO))
         with self.lock:
             self.process = proc
@@ -173,12 +188,15 @@ class EvalPanels:
                         progress(float(frac), msg[0] if msg else "")
                     except ValueError:
                         pass
+                elif line.startswith("PARTIAL "):
+                    self._take_partial(Path(line[8:]), pdir)
                 elif line.startswith("ERROR "):
                     error = line[6:]
             rc = proc.wait()
         finally:
             with self.lock:
                 self.process = None
+            shutil.rmtree(pdir, ignore_errors=True)
         if self.closing:
             raise LSMError("evaluation stopped (the server is shutting down)")
         errlog.seek(0)
@@ -190,6 +208,19 @@ class EvalPanels:
         if tables is None:
             raise LSMError("the evaluation finished but wrote no summary.json", path=out)
         return tables
+
+    def _take_partial(self, f: Path, pdir: Path) -> None:
+        """Read one partial table file of the worker (in our own ``pdir`` only) and keep it for the page."""
+        if f.parent != pdir:
+            return
+        try:
+            tables = json.loads(f.read_text(encoding="utf-8"))
+            f.unlink()
+        except (OSError, ValueError):
+            return
+        with self.lock:
+            tables["seq"] = (self.partial or {}).get("seq", 0) + 1
+            self.partial = tables
 
     def _ensure(self, *, start: bool) -> None:
         """Load the result if it exists, else start computing it (once)."""
@@ -215,6 +246,8 @@ class EvalPanels:
             return
 
         def run(progress):
+            with self.lock:
+                self.partial = None
             out = self.cache_dir(create=True)
             tables = self._compute(out, progress)
             with self.lock:
@@ -249,7 +282,24 @@ class EvalPanels:
                     "elapsed_s": job.as_dict()["elapsed_s"] if job else 0.0, "source": res["source"],
                     "out_dir": res["out_dir"], "figures": figs, "summary": summ}
         if job is not None:
-            return {**job.as_dict(), "source": "computing"}
+            out = {**job.as_dict(), "source": "computing"}
+            with self.lock:
+                part = self.partial if job.status == "running" else None
+            if part is not None:
+                group = (info.header.method, self.catalogue.encoder_id or info.header.encoder)
+                pending = ("resolution",) if part.get("final") else (
+                    ("w2", "box", "resolution") if part.get("stage") == "sets" else ("resolution",))
+                key = ("partial", part["seq"], group)
+                with self.lock:
+                    figs = self._figs.get(key)
+                if figs is None:
+                    figs = figures(part, group, pending=pending)
+                    with self.lock:  # the figures of older partial tables go
+                        self._figs = {k: v for k, v in self._figs.items() if k[0] != "partial" or k[1] == key[1]}
+                        self._figs[key] = figs
+                out.update(figures=figs, summary={"partial": part.get("stage"), "partial_seq": part["seq"],
+                                                  "final_w2": bool(part.get("final"))})
+            return out
         return {"name": "eval", "status": "idle", "progress": 0.0, "error": None, "elapsed_s": 0.0,
                 "message": "not computed yet (POST /api/eval starts it)"}
 

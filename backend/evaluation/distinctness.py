@@ -86,60 +86,109 @@ class InterMap:
     w2_seconds: float
 
 
+def pair_work(ranks: Sequence[int], map_index: Sequence[int], dim: int) -> float:
+    """The work (about the flops) of every W2 pair of sets from different maps: a GEMM of the two
+    factors and the eigenproblem of the smaller Gram matrix, as :func:`all_pairs_w2` costs it. Used to
+    weigh the groups of a run (and the W2 stage against the others) before any pair is computed."""
+    r = np.asarray(ranks, np.float64)
+    g = np.asarray(map_index)
+    if len(r) < 2:
+        return 0.0
+    diff = g[:, None] != g[None, :]
+    work = 2 * np.outer(r, r) * dim + 6 * np.minimum.outer(r, r) ** 3
+    return float(np.triu(work * diff, 1).sum())
+
+
 def inter_map(maps: Sequence[LatentMap], names: Sequence[str], sets: Sequence[LabelSets], opts: EvalOptions, *,
-              jobs: int = 1, progress: Progress = None) -> InterMap:
+              jobs: int = 1, progress: Progress = None, partial=None, partial_seconds: float = 10.0) -> InterMap:
     """W2 of every pair of sets from different maps of a (method, encoder) group (§5), their
     separation (matching vs non-matching medians, §5.2) and the per-label Kruskal-Wallis test (§5.3),
-    ranked once here by ``opts.separability_order`` (the figures and the dashboard use this rank)."""
+    ranked once here by ``opts.separability_order`` (the figures and the dashboard use this rank).
+
+    ``partial(InterMap)``, if given, gets the tables of the pairs finished so far (the groups done,
+    and the sets of the running group that are done: :func:`all_pairs_w2`'s ``partial``), at most
+    every ``partial_seconds`` and after each group but the last. ``progress`` moves with the work of
+    the pairs (:func:`pair_work`), so a big group takes its share of the bar."""
     ls = maps[0].label_set
     intra = [r for s in sets for r in s.intra]
     groups: dict[tuple[str, str], list[int]] = {}
     for k, m in enumerate(maps):
         groups.setdefault((m.meta.method, m.meta.encoder), []).append(k)
-    cols: dict[str, list] = {c: [] for c in COLUMNS["inter_pairs"]}
-    summary: list[dict] = []
+    done = _Tables()
     skipped: list[str] = []
     t_w2 = 0.0
+    members = {key: [GroupSet(k, f) for k in ks for f in sets[k].fits] for key, ks in groups.items()}
+    work = [pair_work([s.fit.fit.rank for s in g], [s.map_index for s in g], maps[ks[0]].dim) if len(ks) >= 2 else 0.0
+            for g, ks in zip(members.values(), groups.values())]
+    bounds = np.r_[0, np.cumsum(work)] / (sum(work) or 1.0)
     for gi, ((method, enc_id), ks) in enumerate(groups.items()):
-        group = [GroupSet(k, f) for k in ks for f in sets[k].fits]
+        group = members[(method, enc_id)]
         n_skipped = sum(len(sets[k].skipped) for k in ks)
+
+        def tables(I, J, W) -> _Tables:
+            return _group_tables(maps, names, ls, method, enc_id, ks, group, n_skipped, intra, opts, I, J, W)
+
         if len(ks) >= 2 and group:
             t = time.perf_counter()
-            sub = scaled(progress, gi / len(groups), (gi + 1) / len(groups), f"{method}: ")
+            sub = scaled(progress, bounds[gi], bounds[gi + 1], f"{method}: ")
+            emit = None if partial is None else (
+                lambda I, J, W: partial(done.plus(tables(I, J, W)).inter(skipped, 0.0)))
             I, J, W = all_pairs_w2([s.fit.fit for s in group], [s.map_index for s in group],
-                                   mean_term=opts.w2_mean_term, jobs=jobs, progress=sub)
+                                   mean_term=opts.w2_mean_term, jobs=jobs, progress=sub, partial=emit,
+                                   partial_seconds=partial_seconds)
             t_w2 += time.perf_counter() - t
         else:
             I = J = np.zeros(0, np.int64)
             W = np.zeros(0)
-        la = np.array([group[i].fit.label for i in I], np.int64)
-        lb = np.array([group[j].fit.label for j in J], np.int64)
-        match = la == lb
-        cols["method"].extend([method] * len(W))
-        cols["encoder"].extend([enc_id] * len(W))
-        cols["map_a"].extend(names[group[i].map_index] for i in I)
-        cols["label_a"].extend(ls.names[x] for x in la)
-        cols["n_a"].extend(group[i].fit.n for i in I)
-        cols["map_b"].extend(names[group[j].map_index] for j in J)
-        cols["label_b"].extend(ls.names[x] for x in lb)
-        cols["n_b"].extend(group[j].fit.n for j in J)
-        cols["w2"].extend(W.tolist())
-        cols["matching"].extend(match.tolist())
-        summary.append(_method_row(method, enc_id, group, n_skipped, W, match, intra))
-        counts = np.zeros(len(ls), np.int64)
-        for k in ks:
-            counts += np.bincount(maps[k].labels.astype(np.int64), minlength=len(ls))
-        present = sorted({s.fit.label for s in group})
-        for r in label_kruskal(la, lb, W, labels=present, order=opts.separability_order, names=ls.names,
-                               unranked=(VOID,)):  # the reference code's box plots drop void
-            summary.append(_label_row(method, enc_id, ls.names[r["label"]], r, group, int(counts[r["label"]])))
+        done = done.plus(tables(I, J, W))
         if len(ks) < 2:
             skipped.append(f"{method} / {enc_id}: only one map, so no inter-map W2 pairs")
-    pairs = {c: np.asarray(v) for c, v in cols.items()}
-    if not len(pairs["w2"]):
-        pairs = {c: np.asarray([], dtype=object if c in TEXT_PAIR_COLUMNS else np.float64)
-                 for c in COLUMNS["inter_pairs"]}
-    return InterMap(pairs, summary, skipped, t_w2)
+        if partial is not None and gi + 1 < len(groups):
+            partial(done.inter(skipped, t_w2))
+    return done.inter(skipped, t_w2)
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """Inter-map rows of some groups: pair columns (lists) and summary rows."""
+
+    cols: tuple = ()  # ((column, values), ...) in COLUMNS["inter_pairs"] order
+    summary: tuple = ()
+
+    def plus(self, other: "_Tables") -> "_Tables":
+        if not self.cols:
+            return other
+        return _Tables(tuple((c, a + b) for (c, a), (_, b) in zip(self.cols, other.cols)), self.summary + other.summary)
+
+    def inter(self, skipped: list[str], w2_seconds: float) -> InterMap:
+        pairs = {c: np.asarray(v) for c, v in self.cols}
+        if not pairs or not len(pairs["w2"]):
+            pairs = {c: np.asarray([], dtype=object if c in TEXT_PAIR_COLUMNS else np.float64)
+                     for c in COLUMNS["inter_pairs"]}
+        return InterMap(pairs, list(self.summary), list(skipped), w2_seconds)
+
+
+def _group_tables(maps, names, ls, method: str, enc_id: str, ks: list[int], group: list[GroupSet], n_skipped: int,
+                  intra: list[dict], opts: EvalOptions, I, J, W) -> _Tables:
+    """The pair columns and the summary rows (method row, per-label Kruskal-Wallis rows) of one
+    group from its pairs ``I``, ``J`` (indices into ``group``) and W2 values ``W``."""
+    la = np.array([group[i].fit.label for i in I], np.int64)
+    lb = np.array([group[j].fit.label for j in J], np.int64)
+    match = la == lb
+    cols = {"method": [method] * len(W), "encoder": [enc_id] * len(W),
+            "map_a": [names[group[i].map_index] for i in I], "label_a": [ls.names[x] for x in la],
+            "n_a": [group[i].fit.n for i in I], "map_b": [names[group[j].map_index] for j in J],
+            "label_b": [ls.names[x] for x in lb], "n_b": [group[j].fit.n for j in J],
+            "w2": W.tolist(), "matching": match.tolist()}
+    summary = [_method_row(method, enc_id, group, n_skipped, W, match, intra)]
+    counts = np.zeros(len(ls), np.int64)
+    for k in ks:
+        counts += np.bincount(maps[k].labels.astype(np.int64), minlength=len(ls))
+    present = sorted({s.fit.label for s in group})
+    for r in label_kruskal(la, lb, W, labels=present, order=opts.separability_order, names=ls.names,
+                           unranked=(VOID,)):  # the reference code's box plots drop void
+        summary.append(_label_row(method, enc_id, ls.names[r["label"]], r, group, int(counts[r["label"]])))
+    return _Tables(tuple((c, cols[c]) for c in COLUMNS["inter_pairs"]), tuple(summary))
 
 
 def _method_row(method: str, enc_id: str, group: list[GroupSet], n_skipped: int, W: np.ndarray,

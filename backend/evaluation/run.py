@@ -9,20 +9,27 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
+
 from ..encoders import check_compatible, resolve_encoder
 from ..errors import LSMError
-from ..labels import LabelSet
+from ..labels import UNLABELED, VOID, LabelSet
 from ..latent_map import LatentMap
+from ..metrics import sample_size
 from ..progress import Progress, scaled, tick
 from ..resolution import map_bits
 from ..threads import single_thread_worker, torch_threads
-from .distinctness import LabelSets, inter_map, label_sets
+from .distinctness import InterMap, LabelSets, inter_map, label_sets, pair_work
 from .options import EvalOptions, Query, query_set, resolve_options
 from .queryability import query_rows, summarise
 from .resolution import Sweep, built_versions, resolution_table, sweep
 from .tables import EvalResult, versions
 
-PER_MAP_SHARE = 0.7  # of the progress bar: the per-map stages; then W2 pairs up to 0.95, then tables
+# Seconds per unit of each stage's work model (_plan), measured on the sample set (bench/eval_samples.py,
+# one thread): they only weigh the stages against each other, so that the bar moves at a steady pace.
+SECONDS_PER = {"sets": 3.7e-10, "w2": 5.5e-11, "queries": 5.1e-10}
+MODE_COST = {"vlmaps": 6.0}  # per-query cost of a mode relative to one scoring pass (others: 1)
+STAGES = ("sets", "w2", "queries")  # the order of a run: the distinctness panels first, the query stages last
 
 
 @dataclass
@@ -37,6 +44,92 @@ class MapRun:
     @property
     def skipped(self) -> list[str]:
         return self.sets.skipped + self.sweep.skipped
+
+
+class Plan:
+    """One progress bar over every stage of a run, weighed up front: the fraction is
+    sum(weight_s * f_s) / sum(weight_s) with each stage's own fraction f_s never lowered, so the bar
+    only moves forward by construction (whatever order threads report in). Each report carries an
+    estimate of the time left, ``elapsed / done * (1 - done)`` over the work done so far.
+
+    ``weights``: {stage: weight}; :meth:`stage` gives the callback of one stage (or of one item of
+    it: ``stage(name, key)``, the mean over the stage's ``n`` items, each never lowered)."""
+
+    def __init__(self, progress: Progress, weights: dict[str, float], items: dict[str, int] | None = None) -> None:
+        self.progress = progress
+        total = sum(weights.values()) or 1.0
+        self.weights = {k: v / total for k, v in weights.items()}
+        self.items = dict(items or {})
+        self.fractions: dict[tuple[str, object], float] = {}
+        self.done = 0.0
+        self.t0 = time.perf_counter()
+        self.lock = threading.Lock()
+
+    def stage(self, name: str, key: object = None) -> Progress:
+        """Progress callback of stage ``name`` (item ``key`` of it)."""
+        if self.progress is None:
+            return None
+
+        def report(fraction: float, message: str = "") -> object:
+            with self.lock:
+                f = min(1.0, max(0.0, float(fraction)))
+                self.fractions[(name, key)] = max(self.fractions.get((name, key), 0.0), f)
+                self.done = max(self.done, self._total())
+                return self.progress(self.done, _with_eta(message, self.done, time.perf_counter() - self.t0))
+        return report
+
+    def finish(self, name: str) -> None:
+        """Mark stage ``name`` (every item of it) done."""
+        tick(self.stage(name, "*"), 1.0)
+
+    def _total(self) -> float:
+        acc = 0.0
+        for name, w in self.weights.items():
+            if (name, "*") in self.fractions:
+                acc += w * self.fractions[(name, "*")]
+                continue
+            fs = [f for (n, _), f in self.fractions.items() if n == name]
+            acc += w * sum(fs) / max(self.items.get(name, 1), len(fs), 1)
+        return min(1.0, acc)
+
+
+def _with_eta(message: str, done: float, elapsed: float) -> str:
+    """``message`` plus "about N min left" (elapsed / done * (1 - done)), once 2 % and 3 s are done."""
+    if done < 0.02 or elapsed < 3 or done >= 1:
+        return message
+    left = elapsed / done * (1 - done)
+    eta = f"about {max(10, int(round(left / 10)) * 10)} s left" if left < 90 else f"about {round(left / 60)} min left"
+    return f"{message} · {eta}" if message else eta
+
+
+def _plan(maps: Sequence[LatentMap], queries: Sequence[Query], opts: EvalOptions,
+          built: Sequence[dict]) -> dict[str, float]:
+    """The seconds each stage is expected to take (:data:`SECONDS_PER` times a work model), from
+    what is known before any is computed: the label counts (the sampled sets and their ranks), the
+    map sizes, the queries, modes and resolution sweep."""
+    sets = w2 = queries_w = 0.0
+    ranks: dict[tuple, list] = {}
+    for k, m in enumerate(maps):
+        counts = np.bincount(np.asarray(m.labels, np.int64), minlength=len(m.label_set))
+        drop = () if opts.void_sets else (VOID, UNLABELED)
+        n_s = np.array([sample_size(int(c), opts.subsample, opts.subsample_min)
+                        for lab, c in enumerate(counts) if c and lab not in drop], np.float64)
+        n_s = n_s[n_s >= 2]
+        sets += float((n_s * m.dim * (1 + np.minimum(n_s, m.dim))).sum())
+        g = ranks.setdefault((m.meta.method, m.meta.encoder), [[], [], m.dim])
+        g[0].extend(np.minimum(n_s - 1, m.dim).tolist())
+        g[1].extend([k] * len(n_s))
+        per_query = sum(MODE_COST.get(mode, 1.0) for mode in opts.modes) + 1  # + the threshold-free scores
+        sizes = [m.n] + [mb.n for mb, _ in (built[k] or {}).values()]
+        n_sweep = max(0, len([r for r in opts.resolutions if abs(r - m.cell_size) > 1e-9 * m.cell_size])
+                      - len(sizes) + 1)
+        n_all = sum(sizes) + n_sweep * m.n / 4  # a level not built: about a quarter of the voxels per doubling
+        queries_w += n_all * (m.dim + 64) * per_query * len(queries)
+    for r, g, dim in ranks.values():
+        if len(set(g)) >= 2:
+            w2 += pair_work(r, g, dim)
+    return {"sets": sets * SECONDS_PER["sets"], "w2": w2 * SECONDS_PER["w2"],
+            "queries": queries_w * SECONDS_PER["queries"]}
 
 
 def map_names(maps: Sequence[LatentMap]) -> list[str]:
@@ -79,51 +172,41 @@ def _encoders(maps: Sequence[LatentMap], encoder, force: bool) -> list:
     return encs
 
 
-def _one_map(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
-             progress: Progress, built: dict[float, tuple[LatentMap, str]] | None = None) -> MapRun:
-    """Queries at the map's cell size, its label sets, then the resolution sweep (``built``: the same
-    scene built at other cell sizes, {cell size: (map, name)})."""
-    t0 = time.perf_counter()
-    rows = query_rows(m, name, queries, enc, opts, force, scaled(progress, 0.0, 0.5))
-    t1 = time.perf_counter()
-    sets = label_sets(m, name, opts)
-    tick(progress, 0.65)
-    t2 = time.perf_counter()
-    sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 0.65, 1.0), built=built)
-    seconds = {"queries": t1 - t0, "distinctness_sets": t2 - t1, "resolution": time.perf_counter() - t2}
-    tick(progress, 1.0)
-    return MapRun(rows, sets, sw, seconds)
-
-
-def _per_map(maps, names, queries, encs, opts: EvalOptions, force: bool, jobs: int, progress: Progress,
-             built: Sequence[dict] | None = None) -> list[MapRun]:
-    """:func:`_one_map` of every map, on ``jobs`` threads; progress = the mean over maps.
-    ``built[k]``: map k's versions at other cell sizes ({cell size: (map, name)})."""
-    built = built or [None] * len(maps)
-    fractions = [0.0] * len(maps)
-    lock = threading.Lock()
-
-    def progress_of(k: int) -> Progress:
-        def report(f: float, message: str = "") -> None:
-            with lock:
-                fractions[k] = f
-                total = sum(fractions) / len(maps)
-            tick(progress, total, names[k])
-        return report
-
+def _each_map(fn, maps, names, jobs: int):
+    """``fn(k)`` for every map index, on ``jobs`` threads (in order with one job)."""
     if jobs == 1 or len(maps) == 1:
-        return [_one_map(m, names[k], queries, encs[k], opts, force, progress_of(k), built[k])
-                for k, m in enumerate(maps)]
+        return [fn(k) for k in range(len(maps))]
     with ThreadPoolExecutor(max_workers=min(jobs, len(maps)), thread_name_prefix="lsm-eval",
                             initializer=single_thread_worker) as ex:
-        futs = [ex.submit(_one_map, m, names[k], queries, encs[k], opts, force, progress_of(k), built[k])
-                for k, m in enumerate(maps)]
+        futs = [ex.submit(fn, k) for k in range(len(maps))]
         try:
             return [f.result() for f in futs]
         except BaseException:
             for f in futs:
                 f.cancel()
             raise
+
+
+def _sets_of(m: LatentMap, name: str, opts: EvalOptions, progress: Progress) -> tuple[LabelSets, float]:
+    """The distinctness sets of one map (intra rows and fits) and the seconds they took."""
+    t = time.perf_counter()
+    sets = label_sets(m, name, opts)
+    tick(progress, 1.0, name)
+    return sets, time.perf_counter() - t
+
+
+def _queries_of(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
+                progress: Progress, built: dict[float, tuple[LatentMap, str]] | None) -> tuple[list, Sweep, dict]:
+    """Queries at the map's cell size, then the resolution sweep (``built``: the same scene built at
+    other cell sizes, {cell size: (map, name)}); their rows and seconds."""
+    t0 = time.perf_counter()
+    n_levels = 1 + len(opts.resolutions)
+    rows = query_rows(m, name, queries, enc, opts, force, scaled(progress, 0.0, 1 / n_levels, f"queries: {name}"))
+    t1 = time.perf_counter()
+    sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 1 / n_levels, 1.0, f"queries: {name} (cell sizes)"),
+               built=built)
+    tick(progress, 1.0, name)
+    return rows, sw, {"queries": t1 - t0, "resolution": time.perf_counter() - t1}
 
 
 def _map_row(m: LatentMap, name: str, enc) -> dict:
@@ -138,7 +221,7 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
              modes: Sequence[str] | None = None, queries: str | Sequence[Query] | None = None,
              templates: str | None = None, subsample: float | None | str = "default", seed: int | None = None,
              resolutions: Sequence[float] | None = None, encoder=None, force_encoder: bool = False, jobs: int = 1,
-             progress: Progress = None, **kw) -> EvalResult:
+             progress: Progress = None, partial=None, **kw) -> EvalResult:
     """Evaluate ``maps`` (each with ground-truth labels) and return every table of an eval run.
 
     Maps of the same scene, method and encoder at several cell sizes are one map built at several
@@ -151,7 +234,13 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
     any other :class:`EvalOptions` field by name). ``encoder``: an encoder id or a TextEncoder that
     overrides the maps' recorded encoders (``force_encoder`` accepts a different id of the same
     dimension, as ``lsm query``). ``jobs``: threads over maps and over W2 pairs.
-    ``progress(fraction, message)``: returning False cancels (raises :class:`Cancelled`).
+    ``progress(fraction, message)``: returning False cancels (raises :class:`Cancelled`); the
+    fraction only grows (:class:`Plan`) and the message ends with the time left ("about 2 min left").
+    The stages run in the order of :data:`STAGES`: distinctness sets, W2 pairs, queries and sweep.
+    ``partial(tables)``, if given, gets the distinctness tables as they are ready, before the run
+    ends: ``{"stage": "sets", "intra": rows}`` once every map's sets are done, then ``{"stage":
+    "w2", "intra", "inter_pairs", "inter_summary"}`` as blocks of W2 pairs finish (the pairs so
+    far; ``"final": True`` with the complete tables, equal to the result's).
     All numeric work runs with one torch thread per job (``jobs`` Python threads over maps and W2
     pairs), which is fastest when cores are shared.
     """
@@ -164,29 +253,57 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
         jobs = max(1, int(jobs))
         ls = _check_maps(maps)
         qs = query_set(opts, ls)
-        encs = _encoders(maps, encoder, force_encoder)
+        # the text encoders load (seconds: a model import) beside the distinctness sets, which need none;
+        # an incompatible encoder is reported when the sets are done, before the long W2 stage
+        loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lsm-eval-encoders")
+        encs_f = loader.submit(_encoders, maps, encoder, force_encoder)
+        loader.shutdown(wait=False)
         all_names = map_names(maps)
         keep, other_sizes, notes = built_versions(maps, all_names)
         built = [{c: (maps[j], all_names[j]) for c, j in other_sizes.get(i, {}).items()} for i in keep]
-        maps, names, encs = [maps[i] for i in keep], [all_names[i] for i in keep], [encs[i] for i in keep]
-        tick(progress, 0.0, "starting")
+        maps, names = [maps[i] for i in keep], [all_names[i] for i in keep]
+        plan = Plan(progress, _plan(maps, qs, opts, built), items={"sets": len(maps), "queries": len(maps)})
+        tick(plan.stage("sets"), 0.0, "distinctness: label sets")
 
-        per = _per_map(maps, names, qs, encs, opts, force_encoder, jobs, scaled(progress, 0.0, PER_MAP_SHARE), built)
-        t_maps = time.perf_counter()
+        # 1. the distinctness sets of every map (the intra panel), 2. the W2 pairs (the W2 panels, in
+        # blocks), 3. the queries and the resolution sweep: a page shows the first panels early
+        sets_t = _each_map(lambda k: _sets_of(maps[k], names[k], opts, plan.stage("sets", k)), maps, names, jobs)
+        plan.finish("sets")
+        sets = [s for s, _ in sets_t]
+        intra = [r for s in sets for r in s.intra]
+        if partial is not None:
+            partial({"stage": "sets", "intra": intra})
+        encs = [encs_f.result()[i] for i in keep]
+        t_sets = time.perf_counter()
+
+        def inter_partial(im: InterMap) -> None:
+            partial({"stage": "w2", "intra": intra, "inter_pairs": im.pairs, "inter_summary": im.summary})
+
+        inter = inter_map(maps, names, sets, opts, jobs=jobs, progress=plan.stage("w2"),
+                          partial=None if partial is None else inter_partial)
+        plan.finish("w2")
+        if partial is not None:
+            partial({"stage": "w2", "intra": intra, "inter_pairs": inter.pairs, "inter_summary": inter.summary,
+                     "final": True})
+        t_w2 = time.perf_counter()
+
+        qr = _each_map(lambda k: _queries_of(maps[k], names[k], qs, encs[k], opts, force_encoder,
+                                             plan.stage("queries", k), built[k]), maps, names, jobs)
+        plan.finish("queries")
+        per = [MapRun(rows, sets[k], sw, {"queries": sec["queries"], "distinctness_sets": sets_t[k][1],
+                                          "resolution": sec["resolution"]})
+               for k, (rows, sw, sec) in enumerate(qr)]
         qrows = [r for p in per for r in p.query_rows]
         q = summarise(qrows, absent=opts.absent)
         resolution = resolution_table([p.sweep for p in per], opts.modes, absent=opts.absent)
-        tick(progress, PER_MAP_SHARE, "distinctness: W2 pairs")
-
-        inter = inter_map(maps, names, [p.sets for p in per], opts, jobs=jobs,
-                          progress=scaled(progress, PER_MAP_SHARE, 0.95))
-        tick(progress, 0.97, "tables")
-        timings = {"maps": t_maps - t_start, "w2": inter.w2_seconds, "total": time.perf_counter() - t_start,
+        timings = {"maps": (t_sets - t_start) + (time.perf_counter() - t_w2), "sets": t_sets - t_start,
+                   "w2": inter.w2_seconds, "queries": time.perf_counter() - t_w2,
+                   "total": time.perf_counter() - t_start,
                    "per_map": {names[k]: p.seconds for k, p in enumerate(per)}}
         tick(progress, 1.0, "done")
         rows = [dict(_map_row(m, names[k], encs[k]), sweep_maps=[n for _, (_, n) in sorted(built[k].items())])
                 for k, m in enumerate(maps)]
         return EvalResult(opts, rows, qrows, q.table1,
-                          q.per_map, q.per_class, [r for p in per for r in p.sets.intra], inter.pairs, inter.summary,
+                          q.per_map, q.per_class, intra, inter.pairs, inter.summary,
                           resolution, notes + [s for p in per for s in p.skipped] + inter.skipped, versions(), timings,
                           {names[k]: encs[k].id for k in range(len(maps))})
