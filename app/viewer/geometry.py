@@ -302,32 +302,44 @@ def grid_rows(indices: np.ndarray, rows: np.ndarray, n_max: int, *, seed: int = 
     seeded random one of the cell), then topped up to ``n_max`` with seeded random others, so the
     budget is used and the extent of ``rows`` is kept (every coarse cell keeps a voxel).
     Deterministic: the same rows for the same input and seed. Returns sorted rows.
+
+    One voxel per cell without sorting while the coarse grid is small (at most ``_DENSE`` cells: a
+    write of every voxel's position into a table of the cells, the last write of a random order
+    winning), else ``np.unique`` of the cell keys.
     """
     rows = np.asarray(rows, np.int64)
     if n_max <= 0 or len(rows) == 0:
         return rows[:0]
     if len(rows) <= n_max:
         return np.sort(rows)
-    rng = np.random.default_rng(seed)
-    perm = rows[rng.permutation(len(rows))]
-    idx = np.asarray(indices)[perm].astype(np.int64)
+    n = len(rows)
+    perm = np.random.default_rng(seed).permutation(n)
+    idx = np.asarray(indices)[rows].astype(np.float32)
     idx -= idx.min(axis=0)
-    s = max(1.0, float(np.sqrt(len(rows) / n_max)))  # surfaces (what maps are) thin out with the square
-    for _ in range(12):
-        c = np.floor(idx / s).astype(np.int64)
+    s = max(1.0, float(np.sqrt(n / n_max)))  # surfaces (what maps are) thin out with the square
+    for _ in range(16):
+        c = np.floor(idx * np.float32(1.0 / s)).astype(np.int64)
         dims = c.max(axis=0) + 1
         key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
-        _, first = np.unique(key, return_index=True)
-        if len(first) <= n_max:
+        n_cells = int(np.prod(dims))
+        if n_cells <= _DENSE:
+            table = np.full(n_cells, -1, np.int32)
+            table[key[perm]] = perm.astype(np.int32)
+            occ = table[table >= 0]
+        else:
+            _, first = np.unique(key[perm], return_index=True)
+            occ = perm[first]
+        if len(occ) <= n_max:
             break
-        s *= max(1.02, float(np.sqrt(len(first) / n_max)) * 1.01)
-    else:  # pragma: no cover - s grows geometrically, a single cell always fits
-        first = first[:n_max]
-    chosen = np.zeros(len(perm), bool)
-    chosen[first] = True
-    rest = np.flatnonzero(~chosen)[: n_max - len(first)]  # perm is random: the first of the rest are
+        s *= max(1.02, float(np.sqrt(len(occ) / n_max)) * 1.01)
+    chosen = np.zeros(n, bool)
+    chosen[occ] = True
+    rest = perm[~chosen[perm]][: n_max - len(occ)]  # perm is random: the first of the others
     chosen[rest] = True
-    return np.sort(perm[chosen])
+    return rows[chosen]
+
+
+_DENSE = 16_000_000
 
 
 def budget_rows(indices: np.ndarray, labels: np.ndarray | None, budget: int, *, rows: np.ndarray | None = None,
