@@ -186,7 +186,8 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                  viewport: tuple[int, int] = (1200, 800), timeout: float = 400.0, log=print) -> dict:
     """First picture and colours-after-query of the dashboard's 3D view in headless Chromium.
 
-    ``maps``: what ``lsm serve`` would get; ``points``: the point budget (None: the default);
+    The clock starts when the server is ready (encoder loaded, first map read: ``server_ready_s``)
+    and the page is opened. ``maps``: what ``lsm serve`` would get; ``points``: the point budget (None: the default);
     ``encoder``: as ``lsm serve --encoder`` (e.g. ``table:/tmp/scale/scale-table-512.npz``). Returns
     ``first_picture_s`` (page opened -> more than 2,000 voxel pixels in the view), ``first_bytes``
     (websocket bytes the browser had received by then), ``query_server_ms`` (the route's own time),
@@ -212,9 +213,10 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
         import httpx
 
         t = time.perf_counter()
-        while not (st := httpx.get(dash.url + "api/status", timeout=120).json())["ready"]:
+        while not (st := httpx.get(dash.url + "api/status", timeout=120).json())["ready"] or not st["maps_loaded"]:
             assert time.perf_counter() - t < timeout and not st.get("encoder_errors"), f"encoder not ready: {st}"
             time.sleep(0.2)
+        out["server_ready_s"] = time.perf_counter() - t  # encoder and first map loaded (not in the first picture)
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             try:
@@ -226,6 +228,7 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 t0 = time.perf_counter()
                 pg.goto(dash.url)
                 pg.wait_for_function("document.body.dataset.ready === '1'", timeout=timeout * 1000)
+                out["page_ready_s"] = time.perf_counter() - t0
                 pg.add_style_tag(content=_SHOT_CSS)
                 frame = pg.locator("#viewer").element_handle().content_frame()
                 frame.wait_for_load_state()
@@ -242,6 +245,8 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 out["first_picture_s"] = time.perf_counter() - t0
                 out["first_picture_shot_s"] = time.perf_counter() - ts  # the last screenshot took this long
                 out["first_bytes"] = sum(n for _, n in frames)
+                big = [f for f, n in frames if n >= 1_000_000]  # the frame with the points
+                out["points_frame_s"] = (big[0] - t0) if big else None
                 log(f"  first picture {out['first_picture_s']:.1f} s ({out['first_bytes'] / 1e6:.1f} MB over the "
                     f"viewer's websocket)")
                 time.sleep(2.0)  # the camera's first reports and their refinements settle

@@ -48,7 +48,7 @@ def _random_map(seed: int, n: int, n_rare: int, match_share: float):
     return idx, labels, keep
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31), n=st.integers(50, 6000), budget=st.integers(20, 3000),
        n_rare=st.integers(0, 12), share=st.sampled_from([0.0, 0.01, 0.2, 0.9]))
 def test_budget_keeps_every_label_and_match(seed, n, budget, n_rare, share):
@@ -261,3 +261,14 @@ def test_server_sends_an_overview_within_the_budget(big_dash):
         assert c.post("/api/view/style", json={"points": 5}).status_code == 400
     finally:
         vc.close()
+
+
+def test_shade_of_a_subset_equals_the_whole_maps():
+    """Under a budget only the drawn voxels' light is computed; it is the light the whole map's has."""
+    m = _grid_map(120, 90)
+    g = GeometryCache()(m)
+    rows = np.sort(np.random.default_rng(1).choice(m.n, 3000, replace=False))
+    part = g.shade_of(rows).copy()
+    assert g._shade_missing == m.n - 3000
+    full = GeometryCache()(m).shade
+    assert np.array_equal(part, full[rows]) and np.array_equal(g.shade, full)

@@ -146,6 +146,8 @@ class MapGeometry:
     indices: np.ndarray | None = None  # (N, 3) integer grid cells (for the shading)
     labels: np.ndarray | None = None  # (N,) GT label ids (the point budget keeps every label visible)
     _shade: np.ndarray | None = None
+    _shade_missing: int = 0  # rows of _shade not computed yet (NaN)
+    _keys: tuple | None = None  # occupancy_keys(indices), for shading a subset of the rows
     _below: OrderedDict = field(default_factory=OrderedDict)
     _overviews: OrderedDict = field(default_factory=OrderedDict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -194,13 +196,39 @@ class MapGeometry:
     @property
     def shade(self) -> np.ndarray:
         """(N,) float32 light factor of every voxel (:func:`voxel_shade`), computed once per map."""
-        if self._shade is None:
+        if self._shade is None or self._shade_missing:
             sh = voxel_shade(self.indices, self.points) if self.indices is not None \
                 else np.ones(len(self.points), np.float32)
             with self._lock:
-                if self._shade is None:
-                    self._shade = sh
+                self._shade, self._shade_missing = sh, 0
         return self._shade
+
+    def shade_of(self, rows: np.ndarray | None) -> np.ndarray:
+        """The light factor of map ``rows`` only (None: every voxel): under a point budget the view
+        draws a fraction of a large map, and its first picture should not wait for the light of
+        the rest. Computed rows are kept (a per-map array, filled as rows are asked for)."""
+        if rows is None or self.indices is None:
+            return self.shade if rows is None else self.shade[rows]
+        with self._lock:
+            if self._shade is None:
+                self._shade = np.full(len(self.points), np.nan, np.float32)
+                self._shade_missing = len(self.points)
+            sh = self._shade
+            if not self._shade_missing:
+                return sh[rows]
+        todo = rows[np.isnan(sh[rows])]
+        if len(todo):
+            val = voxel_shade(self.indices, self.points, rows=todo, keys=self._sorted_keys())
+            with self._lock:
+                fresh = np.isnan(sh[todo])
+                sh[todo[fresh]] = val[fresh]
+                self._shade_missing -= int(fresh.sum())
+        return sh[rows]
+
+    def _sorted_keys(self):
+        if self._keys is None:
+            self._keys = occupancy_keys(self.indices)
+        return self._keys
 
 
 # the viewer's fixed light: from the front left, above (world, z up); the least light a side gets
@@ -211,7 +239,17 @@ CONTACT = 0.13  # darkening of a top per side neighbour one cell up (at the foot
 _FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.int64)
 
 
-def voxel_shade(indices: np.ndarray, points: np.ndarray) -> np.ndarray:
+def occupancy_keys(indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sorted cell keys, grid min corner - 1, grid shape + 2) of a map's voxels, for :func:`voxel_shade`."""
+    idx = np.asarray(indices, np.int64)
+    lo = idx.min(axis=0) - 1
+    shape = idx.max(axis=0) - lo + 2
+    loc = idx - lo
+    return np.sort((loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]), lo, shape
+
+
+def voxel_shade(indices: np.ndarray, points: np.ndarray, *, rows: np.ndarray | None = None,
+                keys: tuple | None = None) -> np.ndarray:
     """(N,) float32 in (0, 1]: how lit each voxel is, from the occupancy of its grid neighbours.
 
     Tops keep their colour exactly (a voxel whose cell above is empty: floors, seats, table tops),
@@ -222,19 +260,21 @@ def voxel_shade(indices: np.ndarray, points: np.ndarray) -> np.ndarray:
     Lambert term of the sum of their exposed faces' normals under one fixed light, at most
     ``SIDE_MAX``. The viewer multiplies the colours of every colouring by it, so a house reads as
     a house in flat match colours too; the colours a scene keeps (and its PLY export) are unshaded.
+
+    ``rows``: the light of those voxels only (their neighbours are looked up among every voxel;
+    ``keys``: :func:`occupancy_keys` of ``indices``, when the caller keeps it).
     """
-    idx = np.asarray(indices, np.int64)
+    if len(indices) == 0:
+        return np.ones(0, np.float32)
+    keys, lo, shape = keys if keys is not None else occupancy_keys(indices)
+    idx = np.asarray(indices if rows is None else np.asarray(indices)[rows], np.int64)
     n = len(idx)
     if n == 0:
         return np.ones(0, np.float32)
-    lo = idx.min(axis=0) - 1
-    shape = idx.max(axis=0) - lo + 2
 
     def key(a: np.ndarray) -> np.ndarray:
         loc = a - lo
         return (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]
-
-    keys = np.sort(key(idx))
 
     def occupied(a: np.ndarray) -> np.ndarray:
         q = key(a)
@@ -331,7 +371,9 @@ def grid_rows(indices: np.ndarray, rows: np.ndarray, n_max: int, *, seed: int = 
             occ = perm[first]
         if len(occ) <= n_max:
             break
-        s *= max(1.02, float(np.sqrt(len(occ) / n_max)) * 1.01)
+        s *= max(1.05, float(np.sqrt(len(occ) / n_max)) * 1.01)
+    else:  # scattered voxels (each its own cell far up the grid): a seeded random n_max of the cells' voxels
+        occ = np.sort(occ)[np.random.default_rng(seed + 1).permutation(len(occ))[:n_max]]
     chosen = np.zeros(n, bool)
     chosen[occ] = True
     rest = perm[~chosen[perm]][: n_max - len(occ)]  # perm is random: the first of the others

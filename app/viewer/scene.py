@@ -216,7 +216,7 @@ class MapCloud:
         col = self._colors[rows]
         if not self._scene.shaded:
             return col
-        return (col * self._geom.shade[rows][:, None]).astype(np.uint8)
+        return (col * self._geom.shade_of(rows)[:, None]).astype(np.uint8)
 
     def drawn_rows(self) -> np.ndarray:
         """Rows of every voxel the clients draw (overview, matches beyond it, detail chunks)."""
