@@ -385,44 +385,59 @@ def run_cli(args: list[str], maps_dir: Path, *, timeout: float = 1800) -> tuple[
     return float(wall), int(kb) * 1024, r.stdout
 
 
-def tree_rss(pid: int) -> int:
-    """Resident bytes of process ``pid`` and all its descendants (now)."""
-    total, todo = 0, [pid]
+def _pids(pid: int) -> list[int]:
+    """``pid`` and all its descendants."""
+    out, todo = [], [pid]
     while todo:
         p = todo.pop()
+        out.append(p)
         try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) * 1024
             for t in Path(f"/proc/{p}/task").iterdir():
                 todo.extend(int(c) for c in (t / "children").read_text().split())
         except (OSError, ValueError):
             pass
-    return total
+    return out
+
+
+def _field(path: str, name: str) -> int:
+    """Bytes of a ``Name:  123 kB`` line of a /proc file (0 if the process is gone)."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(name):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def tree_rss(pid: int) -> tuple[int, int]:
+    """(resident bytes, proportional set size) of process ``pid`` and its descendants: RSS counts a
+    file page mapped by two processes twice, PSS once (what a shared mapping really costs)."""
+    pids = _pids(pid)
+    return (sum(_field(f"/proc/{p}/status", "VmRSS:") for p in pids),
+            sum(_field(f"/proc/{p}/smaps_rollup", "Pss:") for p in pids))
 
 
 class Sampler(threading.Thread):
-    """Peak of :func:`tree_rss` of a process, sampled every 0.25 s until stopped."""
+    """Peaks of a process's RSS, and of its tree's RSS and PSS, sampled every 0.25 s until stopped."""
 
     def __init__(self, pid: int) -> None:
         super().__init__(daemon=True)
-        self.pid, self.peak, self.peak_main, self._halt = pid, 0, 0, threading.Event()
+        self.pid, self._halt = pid, threading.Event()
+        self.peak_main = self.peak_rss = self.peak_pss = 0
         self.start()
 
     def run(self) -> None:
         while not self._halt.is_set():
-            self.peak = max(self.peak, tree_rss(self.pid))
-            try:
-                for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-                    if line.startswith("VmRSS:"):
-                        self.peak_main = max(self.peak_main, int(line.split()[1]) * 1024)
-            except OSError:
-                pass
+            rss, pss = tree_rss(self.pid)
+            self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+            self.peak_main = max(self.peak_main, _field(f"/proc/{self.pid}/status", "VmRSS:"))
             self._halt.wait(0.25)
 
     def stop(self) -> None:
         self._halt.set()
-        self.join()
+        if self.is_alive():
+            self.join()
 
 
 def measure_info(size: Size, path: Path, maps_dir: Path) -> list[dict]:
@@ -542,13 +557,16 @@ def measure_serve(size: Size, path: Path, maps_dir: Path, t_read: float, work: P
             out.append(figure(f"{size.name} server query {mode} (2nd)", times[1], "s", 1.5 * t_read,
                               ref=f"= {times[1] / t_read:.2f}x (1st {times[0]:.1f} s)"))
         time.sleep(5)  # a background eval worker, if one starts, shows up in the samples
-        rss_now = tree_rss(proc.pid)
+        rss_now, pss_now = tree_rss(proc.pid)
         sampler.stop()
+        fb = size.feature_bytes
         out.append(figure(f"{size.name} server peak RSS (server alone)", sampler.peak_main / GB, "GB",
-                          1.2 * size.feature_bytes / GB, ref=f"= {sampler.peak_main / size.feature_bytes:.2f}x features"))
-        out.append(figure(f"{size.name} server peak RSS (with children)", sampler.peak / GB, "GB",
-                          1.2 * size.feature_bytes / GB, ref=f"= {sampler.peak / size.feature_bytes:.2f}x features"))
-        print(f"    server tree RSS at the end {rss_now / GB:.2f} GB", flush=True)
+                          1.2 * fb / GB, ref=f"= {sampler.peak_main / fb:.2f}x features"))
+        out.append(figure(f"{size.name} server peak PSS (with children)", sampler.peak_pss / GB, "GB",
+                          1.2 * fb / GB, ref=f"= {sampler.peak_pss / fb:.2f}x features"))
+        print(f"    server and children: peak RSS {sampler.peak_rss / GB:.2f} GB (a page mapped by two counts "
+              f"twice); at the end RSS {rss_now / GB:.2f} GB, PSS {pss_now / GB:.2f} GB; "
+              f"processes {len(_pids(proc.pid))}", flush=True)
     finally:
         sampler.stop()
         proc.terminate()
@@ -572,7 +590,9 @@ def measure_view_figures(size: Size, path: Path) -> list[dict]:
     out = [figure(f"{size.name} 3D view: first picture", v["first_picture_s"], "s", 10.0,
                   ref=f"({v.get('first_bytes', 0) / 1e6:.1f} MB sent)")]
     out.append(figure(f"{size.name} 3D view: colours after the answer", max(0.0, v["colours_after_answer_ms"]) / 1e3,
-                      "s", 0.3, ref=f"(server {v.get('query_server_ms') or 0:.0f} ms)"))
+                      "s", 0.3, ref=f"(raw {v['colours_after_answer_ms']:+.0f} ms)"))
+    note(f"{size.name} 3D view: server time of that query", (v.get("query_server_ms") or 0) / 1e3, "s",
+         "(first query of the tab)")
     print(f"    orange on screen {v['orange_after_answer_s']:.1f} s after the answer; drawn {v.get('shown')} of "
           f"{v.get('total')}", flush=True)
     return out
@@ -603,8 +623,10 @@ def run_all(maps_dir: Path | None, sizes: list[str], only: list[str], tmp_root: 
         print(f"generating {', '.join(sizes)} into {made} (deleted after)", flush=True)
         generate(made, sizes)
         maps_dir = made
-    work = Path(tempfile.mkdtemp(prefix="lsm-scale-work-", dir=tmp_root))
+    work = Path(tempfile.mkdtemp(prefix="lsm-scale-work-", dir=tmp_root)).resolve()
     maps_dir = maps_dir.resolve()
+    cwd = os.getcwd()
+    os.chdir(maps_dir)  # the maps record `table:<file name>`: the in-process dashboard finds it here
     try:
         maps = {n: maps_dir / SIZES[n].file for n in sizes if (maps_dir / SIZES[n].file).exists()}
         missing = [n for n in sizes if n not in maps]
@@ -642,6 +664,7 @@ def run_all(maps_dir: Path | None, sizes: list[str], only: list[str], tmp_root: 
         over = [r["what"] for r in results if r["ratio"] > 1]
         print(f"\n{len(results)} figures, {len(over)} over their limit{': ' + '; '.join(over) if over else ''}; {load()}")
     finally:
+        os.chdir(cwd)
         shutil.rmtree(work, ignore_errors=True)
         if made is not None:
             shutil.rmtree(made, ignore_errors=True)
