@@ -59,8 +59,9 @@ def label_sets(m: LatentMap, name: str, opts: EvalOptions) -> LabelSets:
             skipped.append(f"{name}: label {ls.names[lab]} has {len(idx)} sampled voxel(s); "
                            f"a Gaussian fit needs 2 (set skipped)")
             continue
-        X = np.asarray(m.features[idx], dtype=np.float64)
+        X = m.features[idx]  # the sampled rows only, in the map's dtype: fit_gaussian widens them chunk by chunk
         if opts.normalise:
+            X = np.asarray(X, dtype=np.float64)
             nrm = np.linalg.norm(X, axis=1, keepdims=True)
             X = np.where(nrm > 0, X / np.maximum(nrm, 1e-300), X)
         fits.append(LabelFit(lab, len(idx), fit_gaussian(X)))

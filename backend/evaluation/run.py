@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import mmap
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -172,6 +173,32 @@ def _encoders(maps: Sequence[LatentMap], encoder, force: bool) -> list:
     return encs
 
 
+def release_pages(m: LatentMap) -> None:
+    """Drop the pages of a memory-mapped feature matrix from this process (``madvise(DONTNEED)``):
+    they stay in the page cache, shared with any other reader (the dashboard's server), and come
+    back on the next access as minor faults. A run touches every feature of a map in a stage, so
+    without this every map it has seen would count in its resident memory until the end; with it,
+    about one map per thread does. Arrays read into memory are left alone."""
+    a = m.features
+    while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
+        a = getattr(a, "base", None)
+    if a is not None and hasattr(mmap, "MADV_DONTNEED"):
+        try:
+            a._mmap.madvise(mmap.MADV_DONTNEED)
+        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
+            pass
+
+
+def _releasing(progress: Progress, maps: Sequence[LatentMap]) -> Progress:
+    """``progress`` that first drops the pages of ``maps`` (:func:`release_pages`): called after
+    each query, it keeps a stage's resident memory near one pass over one map's features."""
+    def report(fraction: float, message: str = "") -> object:
+        for x in maps:
+            release_pages(x)
+        return None if progress is None else progress(fraction, message)
+    return report
+
+
 def _each_map(fn, maps, names, jobs: int):
     """``fn(k)`` for every map index, on ``jobs`` threads (in order with one job)."""
     if jobs == 1 or len(maps) == 1:
@@ -191,6 +218,7 @@ def _sets_of(m: LatentMap, name: str, opts: EvalOptions, progress: Progress) -> 
     """The distinctness sets of one map (intra rows and fits) and the seconds they took."""
     t = time.perf_counter()
     sets = label_sets(m, name, opts)
+    release_pages(m)
     tick(progress, 1.0, name)
     return sets, time.perf_counter() - t
 
@@ -201,6 +229,7 @@ def _queries_of(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: Ev
     other cell sizes, {cell size: (map, name)}); their rows and seconds."""
     t0 = time.perf_counter()
     n_levels = 1 + len(opts.resolutions)
+    progress = _releasing(progress, [m] + [mb for mb, _ in (built or {}).values()])
     rows = query_rows(m, name, queries, enc, opts, force, scaled(progress, 0.0, 1 / n_levels, f"queries: {name}"))
     t1 = time.perf_counter()
     sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 1 / n_levels, 1.0, f"queries: {name} (cell sizes)"),
@@ -252,6 +281,8 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
                                templates=templates, seed=seed, resolutions=resolutions, **kw)
         jobs = max(1, int(jobs))
         ls = _check_maps(maps)
+        for m in maps:  # reading a map touched every feature (its validation): that need not stay resident
+            release_pages(m)
         qs = query_set(opts, ls)
         # the text encoders load (seconds: a model import) beside the distinctness sets, which need none;
         # an incompatible encoder is reported when the sets are done, before the long W2 stage
