@@ -53,10 +53,10 @@ def main() -> int:
         n_vox = sum(m["n_voxels"] for m in doc["maps"])
         print(f"lsm {' '.join(cmd)}")
         print(f"{len(files)} maps, {n_vox:,} voxels, {size / 1e9:.2f} GB of maps; jobs = {args.jobs}")
-        print(f"wall time {wall:.1f} s: per-map stage {tm['maps']:.1f} s (queries at the native cell size and the "
-              f"resolution sweep, intra sets), all W2 pairs {tm['w2']:.1f} s "
-              f"({len(doc['inter_pairs']['w2']):,} pairs), tables + report + figures "
-              f"{wall - tm['total']:.1f} s")
+        print(f"wall time {wall:.1f} s, in the run's order: distinctness sets {tm['sets']:.1f} s, all W2 pairs "
+              f"{tm['w2']:.1f} s ({len(doc['inter_pairs']['w2']):,} pairs), queries at the native cell size and the "
+              f"resolution sweep {tm['queries']:.1f} s, tables + report + figures {wall - tm['total']:.1f} s; "
+              f"load average {open('/proc/loadavg').read().split()[0]}")
         per = tm["per_map"]
         q = sum(v["queries"] for v in per.values())
         r = sum(v["resolution"] for v in per.values())

@@ -176,3 +176,31 @@ def test_panels_show_the_intra_figure_while_w2_is_pending(samples, tmp_path, mon
     fr = [s["progress"] for s in seen] + [1.0]
     assert all(b >= a for a, b in zip(fr, fr[1:]))
     assert r["figures"]["intra"] == first["figures"]["intra"]  # the partial intra figure is the final one
+
+
+def _rss_file_mb() -> float:
+    return int(next(x for x in open("/proc/self/status") if x.startswith("RssFile")).split()[1]) / 1024
+
+
+def test_release_pages_drops_a_mapped_matrix_from_the_process_and_keeps_its_values(tmp_path):
+    """An evaluation drops the pages of a memory-mapped map after each stage (they stay in the page
+    cache): the process's resident file pages fall by about the matrix, and reads give the same."""
+    from backend.evaluation.run import release_pages
+    from backend.io import write_map
+    from backend.latent_map import LatentMap, MapMeta
+
+    n, d = 60_000, 256  # 29 MiB of float16 features
+    rng = np.random.default_rng(0)
+    idx = np.stack(np.unravel_index(np.arange(n), (100, 100, 6)), axis=1).astype(np.int32)
+    f = rng.standard_normal((n, d)).astype(np.float16)
+    path = write_map(LatentMap(idx, f, 0.05, np.zeros(3), None, None, None, None, MapMeta(method="m", encoder="e")),
+                     tmp_path / "big.lsm.h5")
+    m = read_map(path, mmap=True)
+    assert isinstance(m.features, np.memmap)
+    total = float(np.asarray(m.features, np.float32).sum())  # every page touched
+    before = _rss_file_mb()
+    release_pages(m)
+    after = _rss_file_mb()
+    assert before - after > 0.8 * n * d * 2 / 2**20, (before, after)
+    assert float(np.asarray(m.features, np.float32).sum()) == total
+    release_pages(read_map(path))  # an in-memory map: nothing to drop, no error

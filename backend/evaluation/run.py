@@ -178,11 +178,13 @@ def release_pages(m: LatentMap) -> None:
     they stay in the page cache, shared with any other reader (the dashboard's server), and come
     back on the next access as minor faults. A run touches every feature of a map in a stage, so
     without this every map it has seen would count in its resident memory until the end; with it,
-    about one map per thread does. Arrays read into memory are left alone."""
+    about one map per thread does. Arrays read into memory, and maps not opened read-only, are left
+    alone."""
     a = m.features
     while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
         a = getattr(a, "base", None)
-    if a is not None and hasattr(mmap, "MADV_DONTNEED"):
+    # read-only maps only: DONTNEED on a copy-on-write mapping would throw away its private changes
+    if a is not None and getattr(a, "mode", None) == "r" and hasattr(mmap, "MADV_DONTNEED"):
         try:
             a._mmap.madvise(mmap.MADV_DONTNEED)
         except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
