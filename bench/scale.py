@@ -610,7 +610,7 @@ def measure_eval(maps: dict[str, Path], maps_dir: Path, work: Path) -> list[dict
     print(f"  eval: sample maps {', '.join(p.name for p in sample_maps)} made in {time.perf_counter() - t:.0f} s")
     largest = max(SIZES[n].feature_bytes for n in names)
     wall, rss, _ = run_cli(["eval", *(str(maps[n]) for n in names), *map(str, sample_maps), "--out",
-                            str(work / "eval"), "--no-figures", "--quiet"], maps_dir, timeout=3600)
+                            str(work / "eval"), "--no-figures", "--quiet"], maps_dir, timeout=1800)
     note(f"lsm eval {'+'.join(names)}+2 samples: time", wall, "s")
     return [figure(f"lsm eval {'+'.join(names)}+2 samples: peak RSS", rss / GB, "GB", 1.5 * largest / GB,
                    ref=f"= {rss / largest:.2f}x largest features")]
