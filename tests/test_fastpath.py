@@ -189,3 +189,20 @@ def test_a_cache_of_other_rows_fails_the_spot_check(tmp_path, monkeypatch):
     other = _map(np.random.default_rng(6).standard_normal((N, D)).astype(np.float32))
     assert fastpath._spot_check(m, b)
     assert not fastpath._spot_check(other, b)
+
+
+def test_segmentation_cache_uses_the_fast_path(tmp_path, monkeypatch):
+    """The cache of ``lsm eval`` and the dashboard: the same predictions and scores as the full product."""
+    from backend.query import SegmentationCache
+
+    f, vec, lab = _low_rank(np.float16, seed=7)
+    m = _map(f, lab)
+    enc = _table(tmp_path, vec)
+    cache = SegmentationCache()
+    fast = run(m, QueryParams("sofa", mode="segmentation"), enc, cache=cache)
+    assert fastpath.last_stats().rows == m.n and fastpath.last_stats().columns == 40
+    monkeypatch.setenv("LSM_FASTPATH", "0")
+    full = run(m, QueryParams("sofa", mode="segmentation"), enc)
+    assert np.array_equal(cache.predicted(m, enc), full.predicted)
+    assert np.array_equal(fast.mask, full.mask)
+    assert np.array_equal(fast.scores, full.scores)

@@ -41,13 +41,10 @@ class QueryResult:
         return int(self.mask.sum())
 
 
-_SCORES_LOCK = threading.Lock()
-
-
 def _get_scores(self) -> np.ndarray:
     s = self.__dict__["_scores"]
     if callable(s):
-        with _SCORES_LOCK:
+        with self.__dict__["_scores_lock"]:  # one lock per result: a lazy score may read another result's
             s = self.__dict__["_scores"]
             if callable(s):
                 s = self.__dict__["_scores"] = np.asarray(s(), dtype=np.float32)
@@ -55,7 +52,11 @@ def _get_scores(self) -> np.ndarray:
 
 
 def _set_scores(self, value) -> None:
-    self.__dict__["_scores"] = value if callable(value) else np.asarray(value, dtype=np.float32)
+    if callable(value):
+        self.__dict__["_scores_lock"] = threading.Lock()
+        self.__dict__["_scores"] = value
+    else:
+        self.__dict__["_scores"] = np.asarray(value, dtype=np.float32)
 
 
 QueryResult.scores = property(_get_scores, _set_scores, doc="(N,) float32 scores, computed when first read")

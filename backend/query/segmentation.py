@@ -66,22 +66,32 @@ def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extr
 
 
 class _Entry:
-    """One map's segmentation: predictions, cosines per candidate (K, N; a row per label, so a
-    query reads one contiguous row) and, on the first query, the best two cosines of every voxel,
-    so a query's score is one comparison per voxel."""
+    """One map's segmentation: predictions (from the fast path where it applies) and, when a score
+    is first read, the cosines per candidate (K, N; a row per label, so a query reads one
+    contiguous row) and the best two cosines of every voxel, so a query's score is one comparison
+    per voxel."""
 
-    def __init__(self, m: LatentMap, pred: np.ndarray, cos: np.ndarray):
+    def __init__(self, m: LatentMap, pred: np.ndarray, cosines):
         self.map_ref = weakref.ref(m)
         self.pred = pred
-        self.cos_t = np.ascontiguousarray(cos.T)
+        self._cosines = cosines  # () -> (N, K) float32 cosines, called once
+        self._cos_t: np.ndarray | None = None
         self.top: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.lock = threading.Lock()
 
+    @property
+    def cos_t(self) -> np.ndarray:
+        with self.lock:
+            if self._cos_t is None:
+                self._cos_t = np.ascontiguousarray(self._cosines().T)
+                self._cosines = None
+            return self._cos_t
+
     def best_two(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(argmax, best, second best) cosine of every voxel over the candidates."""
+        c = self.cos_t
         with self.lock:
             if self.top is None:
-                c = self.cos_t
                 best = c[0].copy()
                 second = np.full_like(best, -np.inf)
                 for row in c[1:]:
@@ -90,12 +100,18 @@ class _Entry:
                 self.top = (np.argmax(c, axis=0), best, second)
             return self.top
 
+    def scores(self, col: int) -> np.ndarray:
+        """cos(q) - max cos(other candidates) of candidate ``col`` (float32 like the cosines)."""
+        arg1, best1, best2 = self.best_two()
+        return self.cos_t[col] - np.where(arg1 == col, best2, best1)
+
 
 class SegmentationCache:
     """Thread-safe LRU of map segmentations keyed by (map, encoder id, template set, candidate set).
 
     :meth:`query` answers a label-name query in segmentation mode from the cached segmentation
-    (the same result as running the mode: same ``segment`` call, same scores) and returns None
+    (the same result as running the mode: same ``segment`` call, same scores, computed by the
+    full product when first read) and returns None
     for free text; :meth:`predicted` gives the predicted label of every voxel. A map is held by
     a weak reference: a map that is gone is never mistaken for a new one at the same address.
     """
@@ -121,9 +137,13 @@ class SegmentationCache:
                 self._entries.move_to_end(key)
                 return hit
         # the encoder's id is the caller's check (a mode checks it); the dimension is checked here
-        pred, cos = segment(m, encoder, templates=templates, candidates=candidates, force_encoder=True,
-                            return_scores=True)
-        entry = _Entry(m, pred, cos)
+        pred = segment(m, encoder, templates=templates, candidates=candidates, force_encoder=True)
+        ref = weakref.ref(m)  # the entry must not keep its map alive
+
+        def cosines() -> np.ndarray:
+            return segment(ref(), encoder, templates=templates, candidates=candidates, force_encoder=True,
+                           return_scores=True)[1]
+        entry = _Entry(m, pred, cosines)
         with self._lock:
             self._entries[key] = entry
             self._entries.move_to_end(key)
@@ -145,9 +165,7 @@ class SegmentationCache:
         if lab is None:
             return None
         entry = self._entry(m, encoder, templates, candidates)
-        arg1, best1, best2 = entry.best_two()
         col = label_candidates(m, candidates)[0].index(lab)
-        others = np.where(arg1 == col, best2, best1)
-        s = entry.cos_t[col] - others  # float32 like the cosines
-        return QueryResult(text, "segmentation", s, entry.pred == lab, SCORE_NAME, predicted=entry.pred,
+        return QueryResult(text, "segmentation", lambda: entry.scores(col), entry.pred == lab, SCORE_NAME,
+                           predicted=entry.pred,
                            options={"templates": templates, "candidates": candidates})
