@@ -150,31 +150,53 @@ function ensureLoaded(mapId) {
   if (P.loading !== `${mapId || UI.mainId}|${P.method}`) whenVisible("load");
 }
 
+/** Scores asked for ahead that belong to the answer being drawn (the same query, the same matches). */
+function fits(r, ahead) {
+  const want = P.answer && P.answer.slots && P.answer.slots[0];
+  return !!(r && r.token !== ahead.after && P.data && r.map_id === P.data.map_id && want
+    && r.query === want.text && r.n_matches_map === want.n_matches);
+}
+
+function tookAhead(r, ahead) {
+  P.scores = r; P.token = r.token; P.nreq = 1; P.requestMs = performance.now() - ahead.sent;
+  P.serverMs = r.timing_ms ? r.timing_ms.total : null;
+  $("#projection-card").dataset.scores = "ahead";
+}
+
+/** The current query's scores on the subsample: those asked for ahead if they fit the answer, else a request.
+ * Returns "shown" when the ones asked for ahead are already drawn (nothing left to do). */
 async function fetchScores() {
   const ahead = P.ahead;
   P.ahead = null;
-  if (ahead) {  // asked for as the query was sent: usually here already
+  if (ahead) {  // asked for as the query was sent: usually here already, often drawn already
     const r = await ahead.promise.catch(() => null);
-    const want = P.answer && P.answer.slots && P.answer.slots[0];  // the answer being drawn: the same result?
-    if (r && r.token !== ahead.after && P.data && r.map_id === P.data.map_id && want
-        && r.query === want.text && r.n_matches_map === want.n_matches) {
-      P.scores = r; P.token = r.token; P.nreq = 1; P.requestMs = performance.now() - ahead.sent;
-      P.serverMs = r.timing_ms ? r.timing_ms.total : null;
-      $("#projection-card").dataset.scores = "ahead";
-      return;
+    if (fits(r, ahead)) {
+      if (ahead.applied) return "shown";
+      tookAhead(r, ahead);
+      return "ahead";
     }
   }
   $("#projection-card").dataset.scores = "after";
   try { P.scores = await timed("GET", `/api/projection/scores?method=${P.method}`); P.token = P.scores.token; }
   catch (e) { P.scores = null; P.token = e.status === 409 ? 0 : null; note(e.message); }
+  return "after";
 }
 
-/** A query is being sent: ask for its scores now (the server waits for its result), if they will be drawn. */
-function askAhead() {
+/** A query ``text`` is being sent: ask for its scores now (the server answers once its result exists, before the
+ * query's own answer, which waits for the 3D colours) and draw them the moment they come if they are that
+ * query's; the answer then only confirms them (same matches) or, if not, asks again. */
+function askAhead({ text } = {}) {
   if (!P.visible || !P.data || P.by === "gt" || P.token == null || P.busy || !window.Plotly) return;
   const after = P.token;
-  P.ahead = { after, sent: performance.now(), promise: api("GET", `/api/projection/scores?method=${P.method}&after=${after}`) };
-  P.ahead.promise.catch(() => {});  // a failed query: the recolour (if any) asks again
+  const ahead = { after, text, sent: performance.now(), applied: false,
+    promise: api("GET", `/api/projection/scores?method=${P.method}&after=${after}`) };
+  P.ahead = ahead;
+  ahead.promise.then((r) => {
+    if (P.ahead !== ahead || P.busy || !P.data || r.map_id !== P.data.map_id || r.token === after || r.query !== text) return;
+    tookAhead(r, ahead);
+    ahead.applied = true;
+    repaint(ahead.sent);
+  }, () => {});  // a failed query: the recolour (if any) asks again
 }
 
 /** What the traces of the current colouring are: "gt" (one per label), "plain", "score" (one, coloured by
@@ -254,7 +276,15 @@ async function recolour() {
   if (!P.data) return loadProjection();
   const t0 = performance.now();
   P.nreq = 0;
-  if (P.by !== "gt") { P.busy = true; try { await fetchScores(); } finally { P.busy = false; } }
+  let got = null;
+  if (P.by !== "gt") { P.busy = true; try { got = await fetchScores(); } finally { P.busy = false; } }
+  if (got === "shown" && !P.clearSel) return;  // drawn when they came, ahead of the answer
+  return repaint(t0);
+}
+
+/** Draw the current colouring: a restyle of the colours (score) or points (match) when the plot already has
+ * this colouring's traces, else a new plot. */
+async function repaint(t0) {
   const el = $("#" + PLOT), shape = shapeOf();
   if (!el.data || P.clearSel || P.drawn !== drawnKey() || (shape !== "score" && shape !== "match")) return draw(t0, "recoloured");
   const s = P.scores, d = P.data;

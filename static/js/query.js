@@ -202,7 +202,7 @@ export async function runQuery({ text } = {}) {
   document.body.dataset.queryState = "running";
   try {
     const colourMark = UI.colourRequests;
-    emit("query-sent", { id });  // panels that can ask for their part of the answer ahead of it (the projector)
+    emit("query-sent", { id, text: body.text });  // panels that can ask for their part of the answer ahead of it (the projector)
     const r = await api("POST", "/api/query", body);
     if (id !== queryId) return;
     // a colour request sent while the query ran is newer than the legend in this answer
