@@ -168,6 +168,45 @@ _SHOT_CSS = "body.lsm-shot .legend, body.lsm-shot .match-box, body.lsm-shot .vie
             "body.lsm-shot .mask-warning, body.lsm-shot .busy { visibility: hidden !important; }"
 
 
+# The page's timing hooks, installed in every frame before its own scripts (the viewer's iframe too):
+# when each batch of viewer messages reaches the viewer's page (viser's websocket lives in a worker that
+# posts them; bytes of their arrays, points of their point clouds) and when each answer of POST
+# /api/query reaches the page, on the browser's wall clock (Date.now(): the same in every frame and here).
+TIMING_HOOKS = """(() => {
+  if (window.__lsmFrames) return;
+  window.__lsmFrames = []; window.__lsmAnswers = [];
+  const size = (v, depth) => {  // bytes of the typed arrays in a message (two levels down)
+    if (!v || typeof v !== "object") return 0;
+    if (v.byteLength !== undefined) return v.byteLength;
+    let n = 0;
+    if (depth > 0) for (const k in v) n += size(v[k], depth - 1);
+    return n;
+  };
+  const Wk = window.Worker;  // viser's client runs its websocket in a worker and posts the messages
+  if (Wk) window.Worker = class extends Wk {
+    constructor(...a) {
+      super(...a);
+      this.addEventListener("message", (e) => {
+        const d = e.data;
+        let n = 0, pts = 0;
+        for (const m of (d && d.messages) || []) {
+          n += size(m, 3);
+          if (m.type === "PointCloudMessage" && m.props && m.props.points) pts += m.props.points.length / 3;
+        }
+        window.__lsmFrames.push([Date.now(), n, pts]);
+      });
+    }
+  };
+  const F = window.fetch;
+  if (F) window.fetch = async (...a) => {
+    const r = await F(...a);
+    const u = String((a[0] && a[0].url) || a[0]);
+    if (u.endsWith("/api/query")) window.__lsmAnswers.push(Date.now());
+    return r;
+  };
+})();"""
+
+
 def _view_pixels(pg) -> np.ndarray:
     import io
 
@@ -195,8 +234,8 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
     minus the moment the page got the query's HTTP answer: negative when the colours came first),
     ``orange_after_answer_s`` (answer -> orange on screen; screenshots of a software-WebGL view
     are slow, so this is an upper bound), ``shown`` / ``total`` (voxels drawn / in the map) and the
-    load average. Frames and answers are timed by Chromium's own events (playwright's
-    ``framereceived`` and ``response``), on one clock.
+    load average. Frames and answers are timed in the browser by :data:`TIMING_HOOKS` (the page's
+    and the viewer's own scripts see them then), on one clock.
     """
     from playwright.sync_api import sync_playwright
 
@@ -207,8 +246,6 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
     if points is not None:
         dash.viewer.points = points  # what `lsm serve --points` does
     dash.start()
-    frames: list[tuple[float, int]] = []
-    answers: list[float] = []
     try:
         import httpx
 
@@ -220,15 +257,18 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             try:
-                pg = b.new_context(viewport={"width": viewport[0], "height": viewport[1]}).new_page()
-                pg.on("websocket", lambda ws: ws.on(
-                    "framereceived", lambda payload: frames.append((time.perf_counter(), len(payload)))))
-                pg.on("response", lambda r: answers.append(time.perf_counter())
-                      if r.request.method == "POST" and r.url.endswith("/api/query") else None)
-                t0 = time.perf_counter()
+                ctx = b.new_context(viewport={"width": viewport[0], "height": viewport[1]})
+                ctx.add_init_script(TIMING_HOOKS)
+                pg = ctx.new_page()
+
+                def viewer_frames() -> list[tuple[float, int, int]]:  # (s on time.time's clock, bytes, points)
+                    fr = next((f for f in pg.frames if "/viewer/" in f.url), None)
+                    return [(t / 1e3, n, k) for t, n, k in (fr.evaluate("window.__lsmFrames || []") if fr else [])]
+
+                t0 = time.time()
                 pg.goto(dash.url)
                 pg.wait_for_function("document.body.dataset.ready === '1'", timeout=timeout * 1000)
-                out["page_ready_s"] = time.perf_counter() - t0
+                out["page_ready_s"] = time.time() - t0
                 pg.add_style_tag(content=_SHOT_CSS)
                 frame = pg.locator("#viewer").element_handle().content_frame()
                 frame.wait_for_load_state()
@@ -236,48 +276,55 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 frame.add_style_tag(content='[class*="mantine-Notification"], [data-floating-window] '
                                             '{ display: none !important; }')
                 while True:
-                    ts = time.perf_counter()
+                    ts = time.time()
                     img = _view_pixels(pg)
                     if (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
                         break
-                    assert time.perf_counter() - t0 < timeout, "no picture"
+                    assert time.time() - t0 < timeout, "no picture"
                     time.sleep(0.2)
-                out["first_picture_s"] = time.perf_counter() - t0
-                out["first_picture_shot_s"] = time.perf_counter() - ts  # the last screenshot took this long
-                out["first_bytes"] = sum(n for _, n in frames)
-                big = [f for f, n in frames if n >= 1_000_000]  # the frame with the points
-                out["points_frame_s"] = (big[0] - t0) if big else None
+                out["first_picture_s"] = time.time() - t0
+                out["first_picture_shot_s"] = time.time() - ts  # the last screenshot took this long
+                frames = viewer_frames()
+                out["first_bytes"] = sum(n for _, n, _ in frames)
+                out["first_points"] = sum(k for _, _, k in frames)
+                big = [f for f, _, k in frames if k]  # the messages with the points
+                out["points_arrived_s"] = (big[-1] - t0) if big else None
+                out["api_ms"] = {e["name"].split("/api/")[-1]: round(e["end"]) for e in pg.evaluate(
+                    "performance.getEntriesByType('resource').filter(e => e.name.includes('/api/'))"
+                    ".map(e => ({name: e.name, end: e.responseEnd}))")}  # since the page's navigation
                 log(f"  first picture {out['first_picture_s']:.1f} s ({out['first_bytes'] / 1e6:.1f} MB over the "
                     f"viewer's websocket)")
                 time.sleep(2.0)  # the camera's first reports and their refinements settle
                 pg.select_option("#mode", mode)
                 time.sleep(0.5)
                 pg.evaluate("document.body.dataset.queryState = 'submitted'")
-                t_req = time.perf_counter()
+                t_req = time.time()
                 pg.fill("#query-text", query)
                 pg.press("#query-text", "Enter")
                 pg.wait_for_function("document.body.dataset.queryState === 'done'", timeout=timeout * 1000)
-                t_ans = next((a for a in answers if a > t_req), time.perf_counter())
+                t_ans = max(pg.evaluate("window.__lsmAnswers") or [time.time() * 1e3]) / 1e3
                 lq = pg.evaluate("window.LSM.UI.lastQuery && window.LSM.UI.lastQuery.timing_ms")
                 out["query_server_ms"] = (lq or {}).get("total")
                 while True:  # the burst of frames after the request: over once the socket is quiet for 1 s
-                    ts = [f for f, _ in frames if f > t_req]
-                    if ts and time.perf_counter() - ts[-1] > 1.0:
+                    frames = viewer_frames()
+                    ts = [f for f, _, _ in frames if f > t_req]
+                    if ts and time.time() - ts[-1] > 1.0:
                         break
-                    assert time.perf_counter() - t_req < timeout, "no frames after the query"
-                    time.sleep(0.05)
+                    assert time.time() - t_req < timeout, "no frames after the query"
+                    time.sleep(0.1)
                 out["colours_after_answer_ms"] = (ts[-1] - t_ans) * 1e3
-                out["query_bytes"] = sum(n for f, n in frames if f > t_req)
+                out["query_bytes"] = sum(n for f, n, _ in frames if f > t_req)
+                out["query_points"] = sum(k for f, _, k in frames if f > t_req)  # point clouds (re)sent
                 orange = np.array([255, 127, 14])
                 while True:
-                    ts = time.perf_counter()
+                    ts = time.time()
                     img = _view_pixels(pg)
                     if (np.abs(img - orange).max(axis=2) <= 18).sum() >= 50:
                         break
-                    assert time.perf_counter() - t_ans < timeout, "no orange"
+                    assert time.time() - t_ans < timeout, "no orange"
                     time.sleep(0.1)
-                out["orange_after_answer_s"] = time.perf_counter() - t_ans
-                out["orange_shot_s"] = time.perf_counter() - ts
+                out["orange_after_answer_s"] = time.time() - t_ans
+                out["orange_shot_s"] = time.time() - ts
                 sty = httpx.get(dash.url + "api/view/style", timeout=60,
                                 headers={"X-LSM-Session": pg.evaluate("window.LSM.sid")}).json()
                 out.update({k: sty.get("points", {}).get(k) for k in ("shown", "total", "budget")})
