@@ -272,3 +272,23 @@ def test_shade_of_a_subset_equals_the_whole_maps():
     assert g._shade_missing == m.n - 3000
     full = GeometryCache()(m).shade
     assert np.array_equal(part, full[rows]) and np.array_equal(g.shade, full)
+
+
+def test_a_zoomed_camera_refines_what_it_sees():
+    """Scene.look (a client's camera report): a camera that sees a small part of the map gets that part
+    drawn at full resolution; one that sees the whole map again drops the detail."""
+    from app.viewer import camera_looking_at
+
+    m = _grid_map()
+    scene = Scene(geometry=GeometryCache(), points=20_000)
+    (c,) = scene.show([m], cut=None)
+    near = camera_looking_at((2.0, 2.0, 1.5), (2.0, 2.01, 0.0), fov=0.5, aspect=1.0)
+    scene.look(near)
+    _ = _wait(lambda: scene.points_state()["detail"] > 0, "the zoomed view refined")
+    uv, z = __import__("app.viewer.geometry", fromlist=["project"]).project(c.shown_positions(), near)
+    seen = np.flatnonzero((z > 0) & (uv >= 0).all(axis=1) & (uv <= 1).all(axis=1))
+    _wait(lambda: np.isin(seen, c.drawn_rows()).mean() > 0.99, "every voxel the camera sees drawn")
+    assert c.n_drawn <= 20_000
+    far = camera_looking_at((10.0, -20.0, 25.0), (10.0, 7.5, 0.0), fov=1.2, aspect=1.6)
+    scene.look(far)
+    _wait(lambda: scene.points_state()["detail"] == 0, "the detail dropped")

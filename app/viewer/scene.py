@@ -521,13 +521,20 @@ class Scene:
                 inside = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1)
                 n_in = int(inside.sum())
                 zoomed = n_in < ZOOM_SHARE * len(inside)
+                new = np.asarray(c.rows, np.int64)[inside] if zoomed and n_in else None
                 with self._lock:
                     if c not in self._clouds:
                         continue
-                    if zoomed and n_in:
-                        self._focus[c.slot] = np.asarray(c.rows, np.int64)[inside]
-                    else:
+                    old = self._focus.get(c.slot)
+                    if new is None:
+                        if old is None:
+                            continue
                         self._focus.pop(c.slot, None)
+                    else:
+                        if old is not None and len(np.intersect1d(old, new, assume_unique=True)) \
+                                >= 0.9 * max(len(old), len(new)):
+                            continue  # about the same region (an orbit, a small pan): what is sent stays
+                        self._focus[c.slot] = new
                     self._refine()
 
     def _refine(self) -> None:
