@@ -242,7 +242,7 @@ def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarra
     is not row-independent (:func:`row_independent`: then only the full product gives its values).
 
     The rows are gathered into a contiguous block and multiplied by the same native kernel with
-    the same right-hand side as the full product would use (docs/methods.md §3.3).
+    the same right-hand side as the full product would use (docs/methods.md §2.5).
     """
     v = np.ascontiguousarray(v, dtype=np.float32)
     nat = _native_kernel(features, v)

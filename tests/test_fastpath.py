@@ -1,4 +1,4 @@
-"""The exact low-rank fast path (backend/query/fastpath.py, docs/methods.md §3.3): its masks and
+"""The exact low-rank fast path (backend/query/fastpath.py, docs/methods.md §2.5): its masks and
 predicted labels equal the full product's bit for bit, and its cache follows the map's file."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The exact low-rank fast path of masks and counts (docs/methods.md §3.3).
+"""The exact low-rank fast path of masks and counts (docs/methods.md §2.5).
 
 Real feature matrices have most of their energy in a few dozen directions. Per map, an orthonormal
 basis ``B`` (D x k, the top eigenvectors of the second moment of a seeded sample of rows) and per
@@ -62,6 +62,8 @@ ENERGY = 0.997
 SAMPLE_ROWS = 16384
 SEED = 0
 CHUNK_ROWS = 32768  # rows per block of the interval pass (a few MB of float32 per block)
+# Above this fraction of unsure rows, they are read from one full product rather than gathered.
+RECHECK_FULL = 0.12
 SPOT_ROWS = 64  # rows of a cached basis checked against the map when it is loaded
 _U = 2.0 ** -24  # unit roundoff of float32
 
@@ -338,7 +340,10 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
 
     products.parallel_blocks(m.n, rows_per, job)
     rows = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-    if len(rows):
+    if len(rows) > RECHECK_FULL * m.n:  # gathering that many scattered rows costs more than one pass
+        d = products.dot(m.features, v)
+        out[rows] = exact(d[rows], rows)
+    elif len(rows):
         out[rows] = exact(products.dot_rows(m.features, v, rows), rows)
     _STATS.value = Stats(m.n, int(len(rows)), 1 if one else int(v.shape[1]), b.rank, b.source)
     return out

@@ -11,7 +11,7 @@
 
 Zero feature vectors have similarity 0 with everything and are never predicted as any label.
 Masks of threshold, vlmaps and segmentation on large maps come from the exact fast path
-(backend/query/fastpath.py, docs/methods.md §3.3); their scores are computed by the full product
+(backend/query/fastpath.py, docs/methods.md §2.5); their scores are computed by the full product
 when first read (``QueryResult.scores``).
 A new mode is one :func:`register_mode` call with its options (names of backend/query/options.py
 entries); the CLI, the server and the page pick it up from the registry.

@@ -24,7 +24,7 @@ class QueryResult:
 
     ``scores`` may be given as a function: it is then called (once, thread-safely) when the scores
     are first read, so a caller that needs the mask and counts only never pays for the full product
-    the scores need (the masks of the fast path, backend/query/fastpath.py, docs/methods.md §3.3).
+    the scores need (the masks of the fast path, backend/query/fastpath.py, docs/methods.md §2.5).
     """
 
     text: str

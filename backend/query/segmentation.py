@@ -53,7 +53,7 @@ def segment(m: LatentMap, encoder: TextEncoder, *, templates: str = "none", extr
     texts = names + list(extra)
     cand_ids = np.array(ids + [-2 - k for k in range(len(extra))], dtype=np.int16)
     t = embed_texts(encoder, texts, templates)
-    if not return_scores and fast_applies(m, len(texts)):  # the same argmax (docs/methods.md §3.3)
+    if not return_scores and fast_applies(m, len(texts)):  # the same argmax (docs/methods.md §2.5)
         pred = cand_ids[argmax_columns(m, t.T)]
         pred[m.norms == 0] = -1
         return pred
