@@ -30,6 +30,7 @@ from .tables import EvalResult, versions
 # one thread): they only weigh the stages against each other, so that the bar moves at a steady pace.
 SECONDS_PER = {"sets": 3.7e-10, "w2": 5.5e-11, "queries": 5.1e-10}
 MODE_COST = {"vlmaps": 6.0}  # per-query cost of a mode relative to one scoring pass (others: 1)
+BIG_MAP_BYTES = 512 * 2**20  # feature bytes above which the query stage runs its maps one at a time
 STAGES = ("sets", "w2", "queries")  # the order of a run: the distinctness panels first, the query stages last
 
 
@@ -320,8 +321,11 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
                      "final": True})
         t_w2 = time.perf_counter()
 
+        # a query pass keeps its map's features resident: with a big map, one map at a time (the
+        # query products run on the product workers' threads anyway)
+        q_jobs = 1 if max(m.features.nbytes for m in maps) > BIG_MAP_BYTES else jobs
         qr = _each_map(lambda k: _queries_of(maps[k], names[k], qs, encs[k], opts, force_encoder,
-                                             plan.stage("queries", k), built[k]), maps, names, jobs)
+                                             plan.stage("queries", k), built[k]), maps, names, q_jobs)
         plan.finish("queries")
         per = [MapRun(rows, sets[k], sw, {"queries": sec["queries"], "distinctness_sets": sets_t[k][1],
                                           "resolution": sec["resolution"]})
