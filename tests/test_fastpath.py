@@ -109,27 +109,41 @@ def test_full_rank_random_features(tmp_path, monkeypatch, dtype):
 
 
 def test_duplicated_rows_and_exact_ties(tmp_path, monkeypatch):
-    """Two label vectors that differ only where the features are 0 give bit-identical products:
-    argmax goes to the first, 'strictly best' is False, for every duplicated row alike."""
+    """'chair' and 'sofa' differ only in dimension 0 (+0.5 / -0.5, the same norm): on the 5 % of rows
+    whose feature 0 is 0 their products are bit-identical, so argmax goes to the first (chair) and
+    neither is strictly best; those rows are recomputed row by row (not by the full-product fallback)."""
     f, vec, lab = _low_rank(np.float32, seed=2)
-    f[:, 0] = 0
+    rng = np.random.default_rng(3)
+    f[:, 0] = np.where(rng.random(N) < 0.05, 0, 3 * np.sign(rng.standard_normal(N)))
     f[N // 2:] = f[: N // 2]  # every row twice
     chair, sofa = NAMES.index("chair"), NAMES.index("sofa")
     vec[sofa] = vec[chair]
-    vec[sofa, 0] = -vec[chair, 0] - 0.0  # the same norm; differs only in dimension 0, where every feature is 0
-    assert vec[sofa, 0] != vec[chair, 0]
+    vec[chair, 0], vec[sofa, 0] = 0.5, -0.5
+    vec /= np.linalg.norm(vec, axis=1, keepdims=True)
     m = _map(f, lab)
     enc = _table(tmp_path, vec)
+    tie = f[:, 0] == 0
     d = m.dot(vec[[chair, sofa]].astype(np.float32).T)
-    assert np.array_equal(d[:, 0], d[:, 1])  # the constructed ties are exact
+    assert np.array_equal(d[tie, 0], d[tie, 1]) and not np.any(d[~tie, 0] == d[~tie, 1])  # the ties are exact
     _check_all(m, enc, monkeypatch)
-    seg = run(m, QueryParams("sofa", mode="segmentation"), enc)
-    assert not seg.mask.any()  # sofa ties with chair, which comes first
-    labels = run(m, QueryParams("chair", mode="vlmaps", negatives="labels", postprocess=PostProcess(where="none")),
-                 enc)
-    assert not labels.raw_mask.any()  # chair is never strictly best: sofa ties with it
-    for fn in (lambda: fastpath.argmax_columns(m, vec[[chair, sofa]].astype(np.float32).T),):
-        assert not fn().any()
+    pair = vec[[chair, sofa]].astype(np.float32).T
+    best = fastpath.argmax_columns(m, pair)
+    st = fastpath.last_stats()
+    assert 0 < st.rechecked < fastpath.RECHECK_FULL * N  # the ties went through products.dot_rows
+    assert np.array_equal(best, np.argmax(d, axis=1)) and not best[tie].any()
+    assert not fastpath.best_mask(m, pair, 0)[tie].any() and not fastpath.best_mask(m, pair, 1)[tie].any()
+
+
+def test_dot_rows_is_the_full_product_bit_for_bit():
+    from backend import products
+
+    rng = np.random.default_rng(8)
+    for dtype in (np.float16, np.float32):
+        f = (rng.standard_normal((N, D)) * 3).astype(dtype)
+        rows = np.sort(rng.choice(N, 300, replace=False))
+        for k in (1, 3, 40):
+            v = rng.standard_normal((D, k) if k > 1 else D).astype(np.float32)
+            assert np.array_equal(products.dot_rows(f, v, rows), products.dot(f, v)[rows])
 
 
 def test_threshold_at_the_cut_and_zero_rows(tmp_path, monkeypatch):

@@ -64,6 +64,7 @@ SEED = 0
 CHUNK_ROWS = 32768  # rows per block of the interval pass (a few MB of float32 per block)
 # Above this fraction of unsure rows, they are read from one full product rather than gathered.
 RECHECK_FULL = 0.12
+PILOT_ROWS = 4096  # rows of the pilot block that estimates the unsure fraction
 SPOT_ROWS = 64  # rows of a cached basis checked against the map when it is loaded
 _U = 2.0 ** -24  # unit roundoff of float32
 
@@ -327,6 +328,7 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
     lock = threading.Lock()
     factor = np.float32(1 + 1e-5)  # the float32 evaluation of the margin (a sum of 3 products)
     rows_per = 65536 if one else max(1024, (1 << 18) // v.shape[1])
+    k = 1 if one else int(v.shape[1])
 
     def job(s: int, e: int) -> None:
         est = torch.mm(_tensor(b.coords[s:e]), yt).numpy()
@@ -338,6 +340,15 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
             with lock:
                 parts.append(np.flatnonzero(unsure) + s)
 
+    # a pilot block first: when most rows would be unsure, one full product is cheaper than the pass
+    pilot = min(m.n, PILOT_ROWS)
+    start = int(np.random.default_rng(SEED).integers(0, m.n - pilot + 1))
+    job(start, start + pilot)
+    if parts and len(parts[0]) > RECHECK_FULL * pilot:
+        out[:] = exact(products.dot(m.features, v), slice(None))
+        _STATS.value = Stats(m.n, m.n, k, b.rank, b.source + ", full product (pilot)")
+        return out
+    parts.clear()
     products.parallel_blocks(m.n, rows_per, job)
     rows = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
     if len(rows) > RECHECK_FULL * m.n:  # gathering that many scattered rows costs more than one pass
@@ -345,7 +356,7 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
         out[rows] = exact(d[rows], rows)
     elif len(rows):
         out[rows] = exact(products.dot_rows(m.features, v, rows), rows)
-    _STATS.value = Stats(m.n, int(len(rows)), 1 if one else int(v.shape[1]), b.rank, b.source)
+    _STATS.value = Stats(m.n, int(len(rows)), k, b.rank, b.source)
     return out
 
 
