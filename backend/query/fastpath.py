@@ -157,9 +157,9 @@ def _build(m: LatentMap) -> Basis:
     """PCA of a seeded sample, then one pass: coordinates and rigorous residual bounds.
 
     With Z = fl(X B) from the product kernel, |Z - X B| <= gamma_D ||x|| per column, so with
-    eps = gamma_D sqrt(k) ||x|| (and G = B^T B in float64):
-    ||x - B c||^2 = ||x||^2 - 2 c . B^T x + c^T G c <= nx^2 - 2 c . Z + c^T G c + 2 ||c|| eps and
-    ||B^T (x - B c)|| <= ||Z - G c|| + eps, evaluated in float64 and rounded up.
+    eps = gamma_D sqrt(k) ||x||, c = Z and dG >= ||B^T B - I||_2 (the Frobenius norm, float64):
+    ||x - B c||^2 = ||x||^2 - 2 c . B^T x + c^T B^T B c <= nx^2 - ||c||^2 + 2 ||c|| eps + dG ||c||^2 and
+    ||B^T (x - B c)|| = ||(B^T x - c) + (I - B^T B) c|| <= eps + dG ||c||, evaluated in float64, rounded up.
     """
     f = m.features
     n, d = f.shape
@@ -173,7 +173,7 @@ def _build(m: LatentMap) -> Basis:
     k = max(MIN_RANK, min(MAX_RANK, k, d))
     B = np.ascontiguousarray(v[:, :k], dtype=np.float32)
     B64 = B.astype(np.float64)
-    G = B64.T @ B64
+    dG = float(np.linalg.norm(B64.T @ B64 - np.eye(k))) * (1 + 1e-6) + 1e-15 * k
     coords = products.dot(f, B)  # (N, k) float32: the same kernel as every product
     g_d, g_k = _gamma(d), _gamma(k)
     col = float(np.sqrt(np.max(np.einsum("ij,ij->j", B64, B64))))  # largest column norm (~1)
@@ -184,13 +184,11 @@ def _build(m: LatentMap) -> Basis:
         c = coords[s:e].astype(np.float64)
         x = nx[s:e]
         eps = g_d * col * np.sqrt(k) * x
-        gc = c @ G
         cc = np.einsum("ij,ij->i", c, c)
         cn = np.sqrt(cc)
-        r2 = x * x - 2 * cc + np.einsum("ij,ij->i", c, gc) + 2 * cn * eps
-        r2 += 1e-12 * (x * x + cc * 2)  # the float64 evaluation itself
+        r2 = x * x - cc + 2 * cn * eps + dG * cc + 1e-12 * (x * x + cc)  # the last: the float64 evaluation
         resid = np.sqrt(np.maximum(r2, 0)) * (1 + 1e-9)
-        leak = (np.sqrt(np.einsum("ij,ij->i", c - gc, c - gc)) + eps) * (1 + 1e-9) + 1e-12 * x + g_k * cn
+        leak = (eps + dG * cn) * (1 + 1e-9) + 1e-12 * x + g_k * cn
         for j, a in enumerate((resid, leak, g_d * x)):
             a32 = a.astype(np.float32)
             bounds[s:e, j] = np.where(a32 < a, np.nextafter(a32, np.float32(np.inf)), a32)
