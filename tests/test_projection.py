@@ -138,10 +138,15 @@ def test_projection_api(dash, maps):
         # asked for as a query is sent (after = the token shown): the answer is the new query's scores, and a
         # request for the current token waits for the next result
         assert s["token"] > 0 and s["n_matches_map"] == int(slot.result.mask.sum())
-        with ThreadPoolExecutor(1) as ex, httpx.Client(base_url=dash.url, timeout=120, headers=c.headers) as c2:
-            ahead = ex.submit(lambda: c2.get("/api/projection/scores", params={"after": s["token"]}).json())
+        with ThreadPoolExecutor(2) as ex, httpx.Client(base_url=dash.url, timeout=120, headers=c.headers) as c2:
+            first = ex.submit(lambda: c2.get("/api/projection/scores", params={"after": s["token"]}))
             time.sleep(0.5)
-            assert not ahead.done()  # no new result yet: it waits
+            assert not first.done()  # no new result yet: it waits
+            ahead = ex.submit(lambda: c2.get("/api/projection/scores", params={"after": s["token"]}).json())
+            r = first.result(timeout=30)  # a tab waits with one request at a time: the newer one stands
+            assert r.status_code == 409 and r.json()["field"] == "after"
+            time.sleep(0.3)
+            assert not ahead.done()
             c.post("/api/query", json={"text": "floor", "mode": "threshold", "threshold": 0.3})
             got = ahead.result(timeout=60)
         assert got["query"] == "floor" and got["token"] not in (0, s["token"])

@@ -60,6 +60,25 @@ class Projections:
         self._key_locks: dict[tuple, threading.Lock] = {}
         self._tokens: dict[int, tuple[weakref.ref, int]] = {}  # id(result) -> (the result, its token)
         self._next_token = 1
+        self._waits: dict[str, int] = {}  # session id -> number of its latest waiting scores request
+        self._n_waits = 0
+
+    def wait_number(self, sid: str) -> int:
+        """Register a scores request of session ``sid`` that waits for the next result; an earlier one of the
+        same session still waiting then gives up (``still_waiting``), so a session blocks one server thread."""
+        with self._lock:
+            self._n_waits += 1
+            self._waits[sid] = self._n_waits
+            return self._n_waits
+
+    def still_waiting(self, sid: str, number: int) -> bool:
+        with self._lock:
+            return self._waits.get(sid) == number
+
+    def done_waiting(self, sid: str, number: int) -> None:
+        with self._lock:
+            if self._waits.get(sid) == number:
+                del self._waits[sid]
 
     def token(self, result: Any) -> int:
         """A number naming a query result (a session's ``slot.result``) while it lives: a new query or
@@ -168,7 +187,8 @@ def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int =
            after: int | None = None) -> dict:
     """GET /api/projection/scores: the current query's cosine scores and mask on the subsample (409 without a
     query). With ``after``: those of the first result whose token differs from ``after`` (waiting up to
-    WAIT_S for it, 408 past that), so a page that asks as it sends a query gets its scores at once.
+    WAIT_S for it, 408 past that; 409 if a newer such request of the session came meanwhile), so a page
+    that asks as it sends a query gets its scores at once.
 
     The scores are ``Projection.cosine`` (the subsample's unit rows, kept with the projection, times
     the query's unit text embedding): a new query's recolour costs one product of 20k rows, not a
@@ -177,11 +197,18 @@ def scores(projections: Projections, s: Any, *, method: str = "pca", seed: int =
     t0 = time.perf_counter()
     slot, res = _current(s)
     if after is not None:
-        while projections.token(res) == after or res is None:
-            if time.perf_counter() - t0 > WAIT_S:
-                raise LSMError(f"no new query result within {WAIT_S:.0f} s", field="after", status=408)
-            time.sleep(POLL_S)
-            slot, res = _current(s)
+        number = projections.wait_number(s.id)
+        try:
+            while projections.token(res) == after or res is None:
+                if not projections.still_waiting(s.id, number):
+                    raise LSMError("a newer scores request of this tab waits for the next result", field="after",
+                                   status=409)
+                if time.perf_counter() - t0 > WAIT_S:
+                    raise LSMError(f"no new query result within {WAIT_S:.0f} s", field="after", status=408)
+                time.sleep(POLL_S)
+                slot, res = _current(s)
+        finally:
+            projections.done_waiting(s.id, number)
     waited = time.perf_counter() - t0
     if res is None:
         raise LSMError("no query yet: run a query first", status=409)
