@@ -183,6 +183,7 @@ def test_cache_follows_the_file(tmp_path, monkeypatch):
     write_map(_map(g, lab), path)
     assert fresh() == "built"
     assert fresh() == "cache"
+    assert len(list((tmp_path / "cache" / "fastpath").iterdir())) == 2  # the old file's basis is gone
     # a corrupt cache (bytes changed in the middle of the coordinates) is rebuilt, never trusted
     npy = max((tmp_path / "cache" / "fastpath").glob("*.npy"), key=os.path.getmtime)
     raw = bytearray(npy.read_bytes())

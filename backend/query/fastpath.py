@@ -257,6 +257,25 @@ def _store(b: Basis, key: dict) -> None:
     with atomic_path(folder / f"{name}.json", field="fast-path cache") as tmp:  # written last: the commit
         tmp.write_text(json.dumps(meta))
     b.source = "built"
+    _forget_older(folder, key, name)
+
+
+def _forget_older(folder: Path, key: dict, keep: str) -> None:
+    """Remove the cached bases of earlier versions of the same file (the cache does not grow with
+    every rewrite of a map)."""
+    for js in folder.glob("*.json"):
+        if js.stem == keep:
+            continue
+        try:
+            old = json.loads(js.read_text()).get("key", {})
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(old, dict) and old.get("path") == key["path"]:
+            for f in (js, js.with_suffix(".npy")):
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
 
 
 def _load(m: LatentMap, key: dict) -> Basis | None:
