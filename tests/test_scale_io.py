@@ -143,3 +143,20 @@ def test_the_server_maps_the_features(tmp_path):
     m = cat.get(cat.first_id)
     assert isinstance(m.features, np.memmap) and not m.features.flags.writeable
     assert np.array_equal(np.asarray(m.features), read_map(p).features)
+
+
+@pytest.mark.parametrize("layout", ["chunked", "big-endian"])
+def test_mmap_falls_back_to_a_read_where_the_file_cannot_be_mapped(tmp_path, layout):
+    """Features stored chunked or big-endian (files of other writers) cannot be mapped as they are:
+    read_map(mmap=True) then reads them into memory, with the same values."""
+    p, m = _big_features_map(tmp_path, n=2000, d=32)
+    with h5py.File(p, "r+") as h:
+        f = h["features"][()]
+        del h["features"]
+        if layout == "chunked":
+            h.create_dataset("features", data=f, chunks=(256, 32))
+        else:
+            h.create_dataset("features", data=f.astype(">f4"))
+    r = read_map(p, mmap=True)
+    assert not isinstance(r.features, np.memmap) and r.features.dtype == np.float32
+    assert np.array_equal(r.features, m.features) and np.array_equal(r.norms, m.norms)
