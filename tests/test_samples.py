@@ -2,9 +2,10 @@
 and that `lsm eval` on them shows the paper's findings (issue 11 §3; sample_maps/README.md lists them).
 
 Real parts throughout: houses from trimesh primitives, features from the bundled minilm encoder's
-embeddings of the captions. Kept small: one one-room house (at 0.02 m and 0.2 m), one house of the
-default set at the default 0.05 m, a 2-house set at 0.2 m, and the first 2 houses of the default set at
-its three cell sizes, evaluated once (``findings``: it shows the default set's findings, README).
+embeddings of the captions. Kept small: one one-room house (at 0.02 m and 0.2 m), a 2-house set at 0.2 m,
+and the first 2 houses of the default set at its three cell sizes, generated and evaluated once
+(``findings``: it shows the default set's findings, README; its house00 maps at 0.05 m also serve the
+map-content and query tests).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from backend.evaluation import evaluate
 from backend.io import read_map
 from backend.labels import UNLABELED, VOID, mpcat40
 from backend.metrics import aggregate, average_precision, confusion_counts
-from backend.query import run_query, segment
+from backend.query import option, run_query, segment
 from backend.samples import (METHODS, SimParams, generate_samples, house_seeds, make_house, params_table,
                              simulate)
 
@@ -48,10 +49,11 @@ def room_maps(one_room, minilm):
 
 
 @pytest.fixture(scope="module")
-def house_maps(minilm):
-    """house00 of the default set at the default 0.05 m, both methods."""
+def house_maps(findings):
+    """house00 of the default set at the default 0.05 m, both methods (the maps ``findings`` wrote)."""
+    out, rows, _, _, _ = findings
     h = make_house(house_seeds(0, 1)[0], name="house00")
-    return h, {meth: simulate(h, meth, 0.05, 0, minilm) for meth in METHODS}
+    return h, {r["method"]: read_map(out / r["file"]) for r in rows if r["house"] == "house00" and r["cell_size"] == 0.05}
 
 
 @pytest.fixture(scope="module")
@@ -292,8 +294,8 @@ def test_finding_intra_map_ratios(findings):
     _, _, res, _, mr = findings
     assert mr[VL]["mean_intra_ratio"] - mr[OS]["mean_intra_ratio"] >= 0.05, (mr[VL], mr[OS])
     above = {meth: [r["label"] for r in res.intra if r["method"] == meth and r["ratio"] > 1] for meth in (VL, OS)}
-    assert len(above[VL]) >= 3 and {"floor", "table"} & set(above[VL]), above
-    assert len(above[OS]) <= 2, above
+    assert len(set(above[VL])) >= 3 and {"floor", "table"} & set(above[VL]), above  # distinct classes
+    assert len(set(above[OS])) <= 2, above
     assert len(above[VL]) <= 0.2 * mr[VL]["n_labels"]  # rare
     assert mr[VL]["n_above_one"] == len(above[VL])
 
@@ -313,26 +315,47 @@ def test_finding_resolution(findings):
     f1 = {(r["method"], r["cell_size"]): r["f1"] for r in res.resolution if r["mode"] == "segmentation"}
     vl = [f1[(VL, c)] for c in (0.05, 0.1, 0.2)]
     os_ = [f1[(OS, c)] for c in (0.05, 0.1, 0.2)]
-    assert max(vl) - min(vl) <= 0.10, vl
+    assert all(abs(f - vl[0]) <= 0.05 for f in vl), vl  # within +-0.05 of its 0.05 m value (the issue's words)
     assert os_[0] == max(os_) and os_[0] - os_[2] >= 0.15, os_
 
 
+def _found(m, text: str, encoder, mode: str, truth: np.ndarray) -> tuple[float, float, float]:
+    """(share of the truth voxels in the query's mask, share of the mask that is truth, share of the map in it)."""
+    mask = run_query(m, text, encoder, mode=mode).mask
+    hit = int((mask & truth).sum())
+    return hit / max(1, int(truth.sum())), hit / max(1, int(mask.sum())), float(mask.mean())
+
+
 def test_finding_queries_on_sofas(findings, minilm):
-    """Free-text queries on house00 (VLMaps querying): "sofa", "couch" and "white sofa" cover the sofas with both
-    methods; openscene-sim's masks also take most of the rest of the map (no catch-all class), vlmaps-sim's
-    much less; "relax" gives nothing with either."""
+    """Free-text queries on house00 at 0.05 m (the paper's qualitative figure; what the dashboard shows).
+
+    Threshold mode at the dashboard's default threshold: "sofa", "couch" and "white sofa" find the sofa nearly
+    whole with openscene-sim, the mask mostly sofa (the rest its cushions and other seats); with vlmaps-sim a
+    part of it, in a mask that is mostly something else. VLMaps querying (against "other"): both cover the sofa,
+    openscene-sim's mask is far larger (its weak "other": the low precision of that finding). "striped" (a
+    pattern: cushions, a towel, curtains) gives vlmaps-sim nearly nothing and openscene-sim a few % of the map,
+    mostly false positives; "relax" finds nothing with either."""
     out, rows, _, _, _ = findings
     maps = {r["method"]: read_map(out / r["file"]) for r in rows if r["house"] == "house00" and r["cell_size"] == 0.05}
+    tau = option("threshold").default
+    assert tau == 0.25
     for q in ("sofa", "couch", "white sofa"):
-        got = {}
-        for meth, m in maps.items():
-            mask = run_query(m, q, minilm, mode="vlmaps").mask
-            truth = m.labels == SOFA
-            got[meth] = ((mask & truth).sum() / truth.sum(), mask.mean())
+        got = {meth: _found(m, q, minilm, "threshold", m.labels == SOFA) for meth, m in maps.items()}
+        (r_vl, p_vl, _), (r_os, p_os, _) = got[VL], got[OS]
+        assert r_os >= 0.75 and p_os >= 0.4, (q, got)  # whole sofas, the mask mostly sofa
+        assert r_vl <= r_os - 0.2 and p_vl <= min(0.35, p_os - 0.15), (q, got)  # partial and noisier
+        got = {meth: _found(m, q, minilm, "vlmaps", m.labels == SOFA) for meth, m in maps.items()}
         assert got[VL][0] >= 0.9 and got[OS][0] >= 0.9, (q, got)
-        assert got[OS][1] > 2 * got[VL][1], (q, got)
+        assert got[OS][2] > 2 * got[VL][2], (q, got)
+    striped = {}
     for meth, m in maps.items():
-        assert run_query(m, "relax", minilm, mode="vlmaps").mask.mean() < 0.01, meth
+        inst = [row[0] for row in m.meta.extra["objects"] if "striped" in row[2]]
+        striped[meth] = _found(m, "striped", minilm, "vlmaps", np.isin(m.instances, inst))
+        for mode in ("vlmaps", "threshold"):
+            assert _found(m, "relax", minilm, mode, m.labels == SOFA)[2] < 0.01, (meth, mode)
+    # vlmaps-sim: next to nothing; openscene-sim: the striped things and more than as much again of other things
+    assert striped[VL][2] < 0.002 and striped[OS][2] > max(0.01, 5 * striped[VL][2]), striped
+    assert striped[OS][1] < 0.5 and striped[OS][2] * (1 - striped[OS][1]) > 0.01, striped
 
 
 def test_unknown_method_and_bad_cell_size(one_room, minilm, tmp_path):

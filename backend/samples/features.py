@@ -3,7 +3,7 @@
 For voxel i (owner object o, position p, n_i observations) with object embeddings e (below) the
 stored feature is
 
-    signal_i = (1 - kappa) sum_k W_ik e_k + kappa ctx_i + room_weight c_room(i) + b t_bg
+    signal_i = (1 - kappa) sum_k W_ik e_k + kappa ctx_i + room_weight c_room(i) + b t_bg + gap u_gap
     f_i      = norm_scale * mean_alpha_i * (signal_i + v_o V(p_i) + s_obs n_i^-gamma eps_i)
                / sqrt(|signal_i|^2 + v_o^2 + s_obs^2),        v_o = g view_weight min(1, sqrt(A_o) / view_extent_m)
 
@@ -23,10 +23,18 @@ stored feature is
   every room.
 - c_room: the embedding of the room phrase ("a kitchen"); t_bg, weight b = ``background_weight``: the
   embedding of ``background_text`` ("other"), LSeg's catch-all class, in every observation.
+- u_gap, weight gap = ``modality_gap``: a fixed unit direction per method in the text encoder's null
+  space (:func:`_text_null_space`: no text embedding has a component along it). Image-derived
+  features sit apart from the text embeddings of a vision-language space; the gap lowers every cosine
+  with a text by the same factor per voxel (about 0.3 for a voxel of the queried object, what a fixed
+  threshold such as the dashboard's 0.25 acts on) and changes no argmax: segmentation and VLMaps
+  querying give what they gave without it.
 - V(p): low-frequency view-dependent drift, sqrt(2/K) sum_k cos(w_k . p + phi_k) u_k with random
-  frequencies w_k ~ N(0, 1/view_length^2) and random unit directions u_k (a share
-  ``view_semantic_share`` in the caption span): smooth in space; its weight grows with the object's
-  visible area A_o up to ``view_extent_m`` (a floor is seen piecewise in images of different content).
+  frequencies w_k ~ N(0, 1/view_length^2) and random unit directions u_k: a share
+  ``view_semantic_share`` in the caption span, the rest (appearance no text describes) in the text
+  null space orthogonal to u_gap, so it spreads the features (dispersion, W2) without making one text
+  win over another; smooth in space; its weight grows with the object's visible area A_o up to
+  ``view_extent_m`` (a floor or a wall is seen piecewise in images of different content).
 - eps_i: per-voxel noise of unit expected norm; a share ``semantic_share`` of its variance lies in
   the span of the caption vocabulary (semantic confusion: its top ``semantic_rank`` singular
   directions), the rest is isotropic, drawn in a random ``iso_rank``-dimensional orthonormal
@@ -59,6 +67,7 @@ from scipy import ndimage
 from scipy.special import erf
 
 from ..errors import LSMError
+from ..labels import mpcat40
 from ..progress import Progress, tick
 from ..threads import torch_threads
 from .catalogue import STYLES, all_captions, label_of_group
@@ -182,6 +191,50 @@ def _confusers(encoder) -> dict[str, tuple[str, str]]:
     return {c: caps[int(np.argmax(sim[i]))] for i, (c, _) in enumerate(caps)}
 
 
+GAP_FRAMES = ("There is {} in the scene.", "There is the {} in the scene.", "a photo of {} in the scene.",
+              "a photo of the {} in the scene.", "a photo of one {} in the scene.", "I took a picture of {}.")
+
+
+def _text_null_space(encoder) -> torch.Tensor:
+    """(k, D) orthonormal rows that no text embedding has a component along: what no text describes.
+
+    The text encoder's embeddings of a broad text set (the caption vocabulary, the style group
+    names, the background text and the 42 mpcat40 names in :data:`GAP_FRAMES`: more texts than
+    dimensions) reveal its null space (minilm's embeddings all lie in a 381-d subspace: k = 3); an
+    encoder without one gets its 3 least-used directions (the smallest singular vectors).
+    Torch float64 in the caller's single thread (the same bits everywhere)."""
+    key = (encoder.id, "null")
+    with _EMB_LOCK:
+        if key not in _TEXT:
+            names = [n.replace("_", " ") for n in mpcat40().names]
+            texts = tuple(dict.fromkeys(all_captions() + list(GROUP_NAMES) + ["other"] +
+                                        [fr.format(n) for fr in GAP_FRAMES for n in names]))
+            text = np.stack(list(_texts_unit(encoder, texts).values())).astype(np.float64)
+            _, sv, vt = torch.linalg.svd(torch.from_numpy(text), full_matrices=True)
+            sv = torch.cat([sv, torch.zeros(vt.shape[0] - len(sv), dtype=sv.dtype)])
+            null = vt[sv < 1e-6 * sv[0]]
+            _TEXT[key] = null if len(null) >= 3 else vt[-3:]
+        return _TEXT[key]
+
+
+def _in_null_space(encoder, v: np.ndarray, *, besides: np.ndarray | None = None) -> np.ndarray:
+    """Rows of ``v`` projected onto the text null space (orthogonal to the unit vector ``besides``
+    too, if given) and made unit (float32)."""
+    null = _text_null_space(encoder)
+    r = (torch.from_numpy(np.asarray(v, np.float64)) @ null.T) @ null
+    if besides is not None:
+        b = torch.from_numpy(np.asarray(besides, np.float64))
+        r = r - (r @ b)[..., None] * b
+    return (r / torch.linalg.vector_norm(r, dim=-1, keepdim=True)).numpy().astype(np.float32)
+
+
+def _gap_direction(encoder, mcode: int) -> np.ndarray:
+    """The modality-gap direction of a method: a fixed random vector per method in the text null
+    space (so every query's cosine is scaled and none is shifted); the same in every house and at
+    every cell size."""
+    return _in_null_space(encoder, np.random.default_rng([mcode, 4]).standard_normal(encoder.dim))
+
+
 def _prototype(emb: dict[str, np.ndarray], group: str) -> np.ndarray:
     """Unit mean of the caption embeddings of every style of a group: what its instances share
     whatever their colour or material."""
@@ -300,7 +353,9 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     dirs_iso = rf.standard_normal((K, dim)).astype(np.float32)
     dirs_sem = (torch.from_numpy(rf.standard_normal((K, r)).astype(np.float32)) @ torch.from_numpy(basis)).numpy()
     qv = g("view_semantic_share")
-    dirs = math.sqrt(1 - qv) * dirs_iso / np.linalg.norm(dirs_iso, axis=1, keepdims=True) + \
+    # the appearance share of the drift lies where no text embedding has a component, besides the
+    # modality gap (it spreads the features and lowers their cosines, never favours one text over another)
+    dirs = math.sqrt(1 - qv) * _in_null_space(encoder, dirs_iso, besides=_gap_direction(encoder, mcode)) + \
         math.sqrt(qv) * dirs_sem / np.linalg.norm(dirs_sem, axis=1, keepdims=True)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     om_c, ph_c = _fourier(rf, K, p.coverage_length_m)
@@ -326,7 +381,8 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     W = mixing_weights(vox, g("bleed_sigma_m") * grow, g("bleed_mix"))
     kappa = g("context_weight")
     ctx = context_field(vox, p.context_sigma_m, p.context_grid_m) if kappa > 0 else None
-    t_bg = torch.from_numpy(g("background_weight") * _texts_unit(encoder, (p.background_text,))[p.background_text])
+    t_bg = torch.from_numpy(g("background_weight") * _texts_unit(encoder, (p.background_text,))[p.background_text]
+                            + g("modality_gap") * _gap_direction(encoder, mcode))
     s_obs = g("voxel_noise") * grow
     noise_scale = (s_obs * n_obs.astype(np.float32) ** (-g("noise_obs_exponent"))).astype(np.float32)
     noise_basis = noise_basis.contiguous()

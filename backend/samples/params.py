@@ -107,7 +107,7 @@ class SimParams:
         _pm(0.3, 0.06), "method")
     view_weight: dict[str, float] = _doc(
         "weight of the low-frequency view-dependent noise: random Fourier features of the voxel position "
-        "times random directions, smooth in space", _pm(1.4, 0.08), "method")
+        "times random directions, smooth in space", _pm(3.4, 0.08), "method")
     view_length_m: dict[str, float] = _doc(
         "length scale of the view-dependent noise (the random frequencies have standard deviation 1/length)",
         _pm(0.8, 1.2), "method")
@@ -115,16 +115,17 @@ class SimParams:
         "the view-dependent drift of an object grows with its size: an object whose visible surface is A m2 "
         "drifts by view_weight x min(1, sqrt(A) / view_extent_m) (image-based features: a small object is seen "
         "whole and alike in every image, a floor or a wall piecewise in images of different content); 0: every "
-        "object drifts by view_weight", _pm(4, 0), "method")
+        "object drifts by view_weight", _pm(2.5, 0), "method")
     view_semantic_share: dict[str, float] = _doc(
         "share of the view-dependent drift that lies in the span of the caption vocabulary; the rest is "
-        "appearance (lighting, viewpoint, blur) outside it, which spreads the embeddings but changes little "
-        "what a text query returns", _pm(0.1, 0.6), "method")
+        "appearance (lighting, viewpoint, blur) that no text describes: it lies in the text encoder's null "
+        "space (orthogonal to the modality gap), so it spreads the embeddings and lowers their cosines with "
+        "every text alike but never makes one text win over another", _pm(0.015, 0.6), "method")
     view_terms: int = _doc("number of random Fourier terms of the view-dependent noise and of the coverage "
                            "field", 24, "method")
     voxel_noise: dict[str, float] = _doc(
         "standard deviation (relative to a unit caption embedding) of one observation's noise",
-        _pm(2, 0.15), "method")
+        _pm(2.2, 0.15), "method")
     noise_obs_exponent: dict[str, float] = _doc(
         "a voxel's noise is voxel_noise / n_obs^exponent: 0.5 when the noise of independent views averages "
         "out (image fusion), 0 when it comes from one network prediction per point (3D-aware fusion)",
@@ -166,8 +167,15 @@ class SimParams:
         "weight of the catch-all direction, the embedding of background_text, in every observation: LSeg's "
         "label sets begin with the catch-all class \"other\", so its pixel features of anything lean towards "
         "that text and a query must be specific to beat it; OpenSeg (OpenScene's teacher) has no such class",
-        _pm(0.81, 0.3), "method")
+        _pm(0.83, 0.3), "method")
     background_text: str = _doc("text of the catch-all direction of background_weight", "other", "method")
+    modality_gap: dict[str, float] = _doc(
+        "weight of the modality gap, one fixed direction per method in the text encoder's null space (no text "
+        "embedding has a component along it), in every observation: image-derived features sit apart "
+        "from the text embeddings, so even a voxel of the queried object has a cosine of only about 0.3 with "
+        "its text (CLIP-like) and a fixed threshold such as the dashboard's 0.25 keeps only the best matches; "
+        "it scales every cosine of a voxel by the same factor, so no argmax (segmentation, VLMaps querying) "
+        "changes", _pm(4.0, 2.6), "method")
     native_cell_m: dict[str, float] = _doc(
         "cell size at which the method is at its best", _pm(0.05, 0.02), "method")
     scale_sensitivity: dict[str, float] = _doc(
