@@ -637,7 +637,8 @@ def run_all(maps_dir: Path | None, sizes: list[str], only: list[str], tmp_root: 
         results = []
         for name, path in maps.items():
             size = SIZES[name]
-            t_read = read_once(path)
+            timed = any(x in only for x in ("query", "fastpath", "serve"))
+            t_read = read_once(path) if timed else float("nan")  # the reference of the times
             print(f"\n{name}: {size.n:,} x {size.dim} {size.dtype}, {size.feature_bytes / GB:.2f} GB of features; "
                   f"one read from the page cache {t_read:.2f} s ({size.feature_bytes / t_read / GB:.2f} GB/s); {load()}",
                   flush=True)
