@@ -26,9 +26,10 @@ from .queryability import query_rows, summarise
 from .resolution import Sweep, built_versions, resolution_table, sweep
 from .tables import EvalResult, versions
 
-# Seconds per unit of each stage's work model (_plan), measured on the sample set (bench/eval_samples.py,
-# one thread): they only weigh the stages against each other, so that the bar moves at a steady pace.
-SECONDS_PER = {"sets": 3.7e-10, "w2": 5.5e-11, "queries": 5.1e-10}
+# Seconds per unit of each stage's work model (_plan), measured on the sample set as the dashboard's
+# worker runs it (two threads, segmentation mode; sets 9.5 s, W2 46 s, queries about 320 s with the
+# query fast path of 60ceca0): they only weigh the stages against each other, so the bar keeps a pace.
+SECONDS_PER = {"sets": 4.4e-10, "w2": 2.2e-11, "queries": 4.2e-9}
 MODE_COST = {"vlmaps": 6.0}  # per-query cost of a mode relative to one scoring pass (others: 1)
 BIG_MAP_BYTES = 512 * 2**20  # feature bytes above which the query stage runs its maps one at a time
 STAGES = ("sets", "w2", "queries")  # the order of a run: the distinctness panels first, the query stages last
