@@ -72,6 +72,7 @@ QUERIES = [QueryParams("sofa", mode="threshold", threshold=0.3), QueryParams("wa
 
 
 def _check_all(m, enc, monkeypatch) -> list:
+    fastpath.basis(m)  # made now (a query would start it in the background and use the full product)
     out = []
     for q in QUERIES:
         fast, full, st = _both(m, q, enc, monkeypatch)
@@ -151,6 +152,7 @@ def test_threshold_at_the_cut_and_zero_rows(tmp_path, monkeypatch):
     f, vec, _ = _low_rank(np.float16, seed=3)
     f[10:50] = 0
     m = _map(f)
+    fastpath.basis(m)
     t = vec[NAMES.index("sofa")].astype(np.float32)
     s = m.cosine(t)
     for tau in (float(s[7]), float(np.float32(s[7]) + np.float32(1e-7)), 0.0):
@@ -169,9 +171,11 @@ def test_cache_follows_the_file(tmp_path, monkeypatch):
 
     def fresh():
         m = read_map(path)
-        fast, full, _ = _both(m, q, enc, monkeypatch)
+        fast, full, st = _both(m, q, enc, monkeypatch)
         assert np.array_equal(fast.mask, full.mask)
-        return fastpath.basis(m).source
+        source = fastpath.basis(m).source  # waits for a build started in the background
+        assert (st.basis == "building, full product") == (source == "built")  # a first query never waits
+        return source
 
     assert fresh() == "built"
     assert fresh() == "cache"  # a new process (a new map object) reuses it
@@ -212,6 +216,7 @@ def test_segmentation_cache_uses_the_fast_path(tmp_path, monkeypatch):
 
     f, vec, lab = _low_rank(np.float16, seed=7)
     m = _map(f, lab)
+    fastpath.basis(m)
     enc = _table(tmp_path, vec)
     cache = SegmentationCache()
     fast = run(m, QueryParams("sofa", mode="segmentation"), enc, cache=cache)

@@ -19,8 +19,9 @@ Used by the query modes for masks and predicted labels (threshold, vlmaps, segme
 that are shown (per-voxel colours, PR curves) are computed by the full product when first asked
 for (:class:`backend.query.registry.QueryResult` holds them lazily).
 
-The basis is built on the first query of a map (one pass over the features) and kept on the map
-and, for a map read from a file, in the user cache (``$LSM_CACHE_DIR`` or
+The basis is built in the background after the first query of a map (one pass over the features;
+that query and those until it is ready use the full product) and kept on the map and, for a map
+read from a file, in the user cache (``$LSM_CACHE_DIR`` or
 ``~/.cache/lsm-inspector``, folder ``fastpath``) keyed by the file's identity (device, inode, size,
 modification time) and :data:`BASIS_VERSION`; a cache file that does not match, fails its
 checksum or fails a spot check against the map's rows is rebuilt, never trusted.
@@ -129,12 +130,30 @@ def applies(m: LatentMap, columns: int = 1) -> bool:
 
 
 # ---------------------------------------------------------------------------------- the basis
-def basis(m: LatentMap, *, use_cache: bool = True) -> Basis:
+def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis | None:
     """The basis of ``m``: kept on the map after the first call; else loaded from the user cache
-    when a valid one matches the file, else built (one pass over the features) and cached."""
+    when a valid one matches the file, else built (one pass over the features) and cached.
+
+    ``wait=False`` (what the masks use) never makes the caller wait for a build: it returns a basis
+    already made or loaded from the cache, else None after starting the build in a background thread
+    (the query then uses the full product; the next one the basis). A process exits after its build
+    is done, so a one-shot `lsm query` leaves the basis in the cache for the next one.
+    """
     b = m._fastpath
-    if b is not None:
-        return b
+    if b is not None or not wait and not _BUILD_LOCK.acquire(blocking=False):
+        return b  # (no wait: another build runs; this query uses the full product)
+    if not wait:
+        try:
+            key = _file_key(m) if use_cache else None
+            b = _load(m, key) if key is not None else None
+            if b is not None:
+                m._fastpath = b
+                return b
+        finally:
+            _BUILD_LOCK.release()
+        threading.Thread(target=basis, args=(m,), kwargs=dict(use_cache=use_cache), name="lsm-fastpath-basis",
+                         daemon=False).start()
+        return None
     with _BUILD_LOCK:
         if m._fastpath is not None:
             return m._fastpath
@@ -257,25 +276,30 @@ def _store(b: Basis, key: dict) -> None:
     with atomic_path(folder / f"{name}.json", field="fast-path cache") as tmp:  # written last: the commit
         tmp.write_text(json.dumps(meta))
     b.source = "built"
-    _forget_older(folder, key, name)
+    _forget_older(folder, name)
 
 
-def _forget_older(folder: Path, key: dict, keep: str) -> None:
-    """Remove the cached bases of earlier versions of the same file (the cache does not grow with
-    every rewrite of a map)."""
+def _forget_older(folder: Path, keep: str) -> None:
+    """Remove the cached bases whose map file is gone or has changed since (earlier versions of the
+    same file, maps of deleted temporary folders), so the cache follows the maps that exist."""
     for js in folder.glob("*.json"):
         if js.stem == keep:
             continue
         try:
             old = json.loads(js.read_text()).get("key", {})
-        except (OSError, ValueError, AttributeError):
+            st = os.stat(old["path"])
+            if (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns) == (old["dev"], old["ino"], old["size"],
+                                                                     old["mtime_ns"]):
+                continue  # still the cache of an existing file
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, AttributeError, KeyError, TypeError):
             continue
-        if isinstance(old, dict) and old.get("path") == key["path"]:
-            for f in (js, js.with_suffix(".npy")):
-                try:
-                    f.unlink()
-                except OSError:
-                    pass
+        for f in (js, js.with_suffix(".npy")):
+            try:
+                f.unlink()
+            except OSError:
+                pass
 
 
 def _load(m: LatentMap, key: dict) -> Basis | None:
@@ -337,15 +361,19 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
     low-rank products of rows s:e (n, K) (or (n,) for one vector) and ``mar`` (n,) a bound of
     |full product - est| valid for every column; then ``exact(d, rows)`` with the full product's
     values ``d`` of the rows that were unsure. Returns ``out``."""
-    b = basis(m)
+    b = basis(m, wait=False)
+    one = v.ndim == 1
+    k = 1 if one else int(v.shape[1])
+    if b is None:  # being made in the background: this time the full product
+        out[:] = exact(products.dot(m.features, v), slice(None))
+        _STATS.value = Stats(m.n, m.n, k, 0, "building, full product")
+        return out
     y, mult = _query_side(b, v)
     yt, mt = torch.from_numpy(y), torch.from_numpy(mult)
-    one = v.ndim == 1
     parts: list[np.ndarray] = []
     lock = threading.Lock()
     factor = np.float32(1 + 1e-5)  # the float32 evaluation of the margin (a sum of 3 products)
     rows_per = 65536 if one else max(1024, (1 << 18) // v.shape[1])
-    k = 1 if one else int(v.shape[1])
 
     def job(s: int, e: int) -> None:
         est = torch.mm(_tensor(b.coords[s:e]), yt).numpy()
