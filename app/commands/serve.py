@@ -95,7 +95,7 @@ def run(args) -> int:
     try:
         points = check_budget(args.points) if args.points is not None else None
     except LSMError as e:
-        raise LSMError(str(e), field="--points") from None
+        raise LSMError(e.detail, field="--points") from None
     maps = args.maps or [ensure_samples(sample_dir())]
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
                      eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
