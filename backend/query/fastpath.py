@@ -136,8 +136,9 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
 
     ``wait=False`` (what the masks use) never makes the caller wait for a build: it returns a basis
     already made or loaded from the cache, else None after starting the build in a background thread
-    (the query then uses the full product; the next one the basis). A process exits after its build
-    is done, so a one-shot `lsm query` leaves the basis in the cache for the next one.
+    (the query then uses the full product; the next one the basis). The thread is a daemon: a
+    one-shot `lsm query` exits without waiting for it (the dashboard, `lsm eval` and
+    bench/fastpath.py make the bases that later `lsm query` runs load).
     """
     b = m._fastpath
     if b is not None or not wait and not _BUILD_LOCK.acquire(blocking=False):
@@ -151,8 +152,7 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
                 return b
         finally:
             _BUILD_LOCK.release()
-        threading.Thread(target=basis, args=(m,), kwargs=dict(use_cache=use_cache), name="lsm-fastpath-basis",
-                         daemon=False).start()
+        threading.Thread(target=_background, args=(m, use_cache), name="lsm-fastpath-basis", daemon=True).start()
         return None
     with _BUILD_LOCK:
         if m._fastpath is not None:
@@ -170,6 +170,15 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
                 b.source = "memory"
         m._fastpath = b
         return b
+
+
+def _background(m: LatentMap, use_cache: bool) -> None:
+    """:func:`basis` in a background thread: a failure (the process exiting under it, no memory)
+    only means the full product is used a while longer."""
+    try:
+        basis(m, use_cache=use_cache)
+    except Exception as e:  # noqa: BLE001 - never fatal: masks fall back to the full product
+        log.info("fast-path basis not made (%s)", e)
 
 
 def _build(m: LatentMap) -> Basis:
