@@ -381,12 +381,16 @@ class Session:
             d = voxel_info(m, row, map_id=map_id, slot=slot, label_embeddings=emb)
             k = next((i for i, s in enumerate(self.slots) if s.map_id == map_id), None)
             if highlight and k is not None:
-                rows = instance_rows(m, row)
-                d["instance_size"] = int(len(rows))
-                text = f"{d.get('label', 'voxel')} #{d['instance']}" if d["instance"] is not None else None
-                self.scene.highlight("pick", k, rows, text=text)
-                self.scene.flush()
+                self._highlight_instance(d, m, k, row)
         return d
+
+    def _highlight_instance(self, d: dict, m: LatentMap, k: int, row: int) -> None:
+        """Draw the picked voxel's instance (``d``: its details, which get ``instance_size``) in slot ``k``."""
+        rows = instance_rows(m, row)
+        d["instance_size"] = int(len(rows))
+        text = f"{d.get('label', 'voxel')} #{d['instance']}" if d["instance"] is not None else None
+        self.scene.highlight("pick", k, rows, text=text)
+        self.scene.flush()
 
     def pick_ray(self, origin: Sequence[float], direction: Sequence[float]) -> dict | None:
         """The voxel a click ray hits first across the shown maps, with its instance highlighted."""
@@ -399,10 +403,17 @@ class Session:
                 self._publish("pick", {"hit": False})
                 return None
             slot_i, row = hit
-            d = self.voxel(self.slots[slot_i].map_id, row, highlight=True)
+            mid = self.slots[slot_i].map_id
+            d = self.voxel(mid, row)
+            d["instance_size"] = int(len(instance_rows(self.catalogue.get(mid), row)))
             d["hit"] = True
             self.last_pick = d
+        # the event first: the page marks the pick (projector, details) before the 3D highlight's
+        # frames, which hold a software-WebGL page's main thread ~0.3 s each
         self._publish("pick", d)
+        with self.lock:
+            if self.last_pick is d:  # not replaced by a newer pick meanwhile
+                self._highlight_instance(d, self.catalogue.get(mid), slot_i, row)
         return d
 
     def select_rect(self, screen_min: Sequence[float], screen_max: Sequence[float], camera: CameraPose) -> dict:
@@ -437,8 +448,10 @@ class Session:
                                 names=[self.catalogue.info(s.map_id).name for s in self.slots], slot=k,
                                 slots=self.slots)
             self.last_selection = sel
-            self.scene.highlight("selection", k, r, color=SELECTION, scale=1.15)
-        self._publish("selection", sel)
+        self._publish("selection", sel)  # before the 3D overlay's frames (see pick_ray)
+        with self.lock:
+            if self.last_selection is sel:
+                self.scene.highlight("selection", k, r, color=SELECTION, scale=1.15)
         return sel
 
     def clear_selection(self) -> None:
