@@ -27,9 +27,9 @@ from .resolution import Sweep, built_versions, resolution_table, sweep
 from .tables import EvalResult, versions
 
 # Seconds per unit of each stage's work model (_plan), measured on the sample set as the dashboard's
-# worker runs it (two threads, segmentation mode; sets 9.5 s, W2 46 s, queries about 320 s with the
-# query fast path of 60ceca0): they only weigh the stages against each other, so the bar keeps a pace.
-SECONDS_PER = {"sets": 4.4e-10, "w2": 2.2e-11, "queries": 4.2e-9}
+# worker runs it (two threads, segmentation mode, load 8-9: sets 12 s, W2 103 s, queries 63 s): they
+# only weigh the stages against each other, so that the bar keeps a steady pace.
+SECONDS_PER = {"sets": 5.5e-10, "w2": 5.0e-11, "queries": 8.3e-10}
 MODE_COST = {"vlmaps": 6.0}  # per-query cost of a mode relative to one scoring pass (others: 1)
 BIG_MAP_BYTES = 512 * 2**20  # feature bytes above which the query stage runs its maps one at a time
 STAGES = ("sets", "w2", "queries")  # the order of a run: the distinctness panels first, the query stages last
