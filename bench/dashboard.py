@@ -242,9 +242,7 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
     from app.server.runner import Dashboard
 
     out: dict = {"points": points, "load_before": os.getloadavg()}
-    dash = Dashboard(maps, host="127.0.0.1", port=0, encoder=encoder)
-    if points is not None:
-        dash.viewer.points = points  # what `lsm serve --points` does
+    dash = Dashboard(maps, host="127.0.0.1", port=0, encoder=encoder, points=points)
     dash.start()
     try:
         import httpx

@@ -164,8 +164,8 @@ def big_dash(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("bigroom")
     path = make_room_map(folder / "room01_sim-a.lsm.h5", cell=0.02)
-    with running_dashboard([path], eval_options=LIGHT_EVAL, export_dir=tmp_path_factory.mktemp("exports")) as d:
-        d.viewer.points = 100_000  # as `lsm serve --points 100000` does
+    with running_dashboard([path], eval_options=LIGHT_EVAL, export_dir=tmp_path_factory.mktemp("exports"),
+                           points=100_000) as d:  # as `lsm serve --points 100000`
         t0 = time.time()
         while not httpx.get(d.url + "api/status", timeout=60).json()["ready"]:
             assert time.time() - t0 < 120, "encoder never became ready"
@@ -228,6 +228,8 @@ def test_server_sends_an_overview_within_the_budget(big_dash):
         # a query: its matches all drawn (the sofa beyond the overview is its own node), colours arrive
         r = c.post("/api/query", json={"text": "sofa", "mode": "threshold", "threshold": 0.3})
         assert r.status_code == 200, r.text
+        lp = r.json()["legend"]["points"]  # the answer says what the view draws
+        assert lp["budget"] == 100_000 and lp["total"] == n and lp["overview"] and lp["shown"] <= 100_000, lp
         mask = s.slots[0].result.mask
         drawn = cloud.drawn_rows()
         assert mask.sum() > 1000 and mask[drawn].sum() == mask.sum() and len(drawn) <= 100_000

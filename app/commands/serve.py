@@ -100,9 +100,7 @@ def run(args) -> int:
     dash = Dashboard(maps, host=args.host, port=args.port, encoder=args.encoder, force_encoder=args.force_encoder,
                      eval_dir=args.eval_dir, export_dir=args.export_dir, session_timeout=args.session_timeout,
                      max_sessions=args.max_sessions, token=args.token or os.environ.get(TOKEN_ENV) or None,
-                     allow_hosts=args.allow_host)
-    if points is not None:
-        dash.viewer.points = points  # the budget every new tab's scene starts with
+                     allow_hosts=args.allow_host, points=points)
     infos = dash.services.catalogue.infos
     n = len(infos)
     sim = sum(i.header.simulated for i in infos.values())

@@ -225,6 +225,8 @@ class Legend(BaseModel):
     note: Optional[str] = None
     seq: int = Field(0, description="number of the colour request now shown: of overlapping requests the "
                                     "latest wins, so an answer with a lower seq than one already seen is stale")
+    points: Optional[dict[str, Any]] = Field(None, description="what the 3D view draws under the point budget: "
+                                                      "budget, shown, total, overview (a subsample), detail")
 
 
 class QueryResponse(BaseModel):

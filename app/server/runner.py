@@ -13,7 +13,7 @@ import uvicorn
 from backend.errors import LSMError
 
 from app.services import Services
-from app.viewer import Viewer
+from app.viewer import Viewer, check_budget
 
 from .main import create_app
 from .security import MAX_BODY, TOKEN_RE, WILDCARD, DeadlineH11Protocol, is_loopback, new_token
@@ -48,10 +48,12 @@ class Dashboard:
                  encoder: str | None = None, force_encoder: bool = False, eval_dir: str | Path | None = None,
                  export_dir: str | Path | None = None, log_level: str = "warning", viewer_port: int = 0,
                  eval_options: dict | None = None, session_timeout: float = 1800.0, max_sessions: int = 64,
-                 token: str | None = None, allow_hosts: Sequence[str] = (), max_body: int = MAX_BODY) -> None:
+                 token: str | None = None, allow_hosts: Sequence[str] = (), max_body: int = MAX_BODY,
+                 points: int | None = None) -> None:
         """``token``: required of every request (None: none on a loopback ``host``, a generated one,
         kept in :func:`app.server.security.token_file`, on any other); ``allow_hosts``: extra names the
-        Host header may carry; ``max_body``: the largest request body accepted (bytes)."""
+        Host header may carry; ``max_body``: the largest request body accepted (bytes); ``points``: the
+        3D view's point budget every new tab starts with (None: the default, 500k)."""
         if token is not None and not TOKEN_RE.fullmatch(token):
             raise LSMError("the token must have at least 8 characters, all letters, digits or . _ ~ + / = -",
                            field="--token")
@@ -62,7 +64,10 @@ class Dashboard:
         if port and not port_free(host, port):
             raise LSMError(f"port {port} on {host} is already in use; pass --port with a free port", field="--port")
         self.host, self.port = host, (port or free_port(host))
+        points = check_budget(points) if points is not None else None
         self.viewer = Viewer(host="127.0.0.1", port=viewer_port)  # loopback only: reached through the proxy
+        if points is not None:
+            self.viewer.points = points
         try:
             self.services = Services(maps, encoder_id=encoder, force_encoder=force_encoder, eval_dir=eval_dir,
                                      export_dir=export_dir, eval_options=eval_options, viewer=self.viewer,
