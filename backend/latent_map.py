@@ -11,7 +11,9 @@ import numpy as np
 
 from .errors import LSMError
 from .labels import LabelSet, get_label_set
-from .products import dot, row_norms
+
+# backend.products (torch, native kernels) is imported where a product is made, never at import time:
+# header reads (`lsm info`, backend.io.read_header) import this module and stay free of torch.
 
 
 MAX_EXTENT_M = 1e9  # voxel centres, origin and cell size must lie within this many metres
@@ -196,6 +198,8 @@ class LatentMap:
         if self._norms is None:
             with self._lock:
                 if self._norms is None:
+                    from .products import row_norms
+
                     out = row_norms(self.features)
                     bad = ~np.isfinite(out)
                     if bad.any():
@@ -217,6 +221,8 @@ class LatentMap:
         if v.ndim not in (1, 2) or v.shape[0] != self.dim:
             raise LSMError(f"vector dimension {v.shape[0] if v.ndim else '()'} does not match the map's feature "
                            f"dimension {self.dim}", path=self.path, field="features")
+        from .products import dot
+
         return dot(self.features, v)
 
     @property

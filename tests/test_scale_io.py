@@ -160,3 +160,19 @@ def test_mmap_falls_back_to_a_read_where_the_file_cannot_be_mapped(tmp_path, lay
     r = read_map(p, mmap=True)
     assert not isinstance(r.features, np.memmap) and r.features.dtype == np.float32
     assert np.array_equal(r.features, m.features) and np.array_equal(r.norms, m.norms)
+
+
+def test_lsm_info_imports_no_torch(tmp_path):
+    """`lsm info` (and header reads) import no torch, query or model code: a 10 GB map is described in
+    well under a second, and the product code is imported only where a product is made."""
+    import subprocess
+    import sys
+
+    p, m = _big_features_map(tmp_path, n=2000, d=64)
+    code = ("import sys; from app.cli import main; rc = main(['info', sys.argv[1], '--json']); "
+            "bad = sorted(x for x in ('torch', 'backend.products', 'backend.query', 'backend.encoders') if x in sys.modules); "
+            "assert rc == 0 and not bad, bad; from backend.io import read_map; read_map(sys.argv[1]).norms; "
+            "assert 'backend.products' in sys.modules")
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout.splitlines()[0])["n_voxels"] == m.n
