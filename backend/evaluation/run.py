@@ -20,7 +20,7 @@ from ..metrics import sample_size
 from ..progress import Progress, scaled, tick
 from ..resolution import map_bits
 from ..threads import single_thread_worker, torch_threads
-from .distinctness import InterMap, LabelSets, inter_map, label_sets, pair_work
+from .distinctness import InterMap, LabelSets, label_sets, pair_work
 from .options import EvalOptions, Query, query_set, resolve_options
 from .queryability import query_rows, summarise
 from .resolution import Sweep, built_versions, resolution_table, sweep
@@ -254,7 +254,8 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
              modes: Sequence[str] | None = None, queries: str | Sequence[Query] | None = None,
              templates: str | None = None, subsample: float | None | str = "default", seed: int | None = None,
              resolutions: Sequence[float] | None = None, encoder=None, force_encoder: bool = False, jobs: int = 1,
-             progress: Progress = None, partial=None, **kw) -> EvalResult:
+             progress: Progress = None, partial=None, executor="local", address: str | None = None,
+             **kw) -> EvalResult:
     """Evaluate ``maps`` (each with ground-truth labels) and return every table of an eval run.
 
     Maps of the same scene, method and encoder at several cell sizes are one map built at several
@@ -276,7 +277,24 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
     far; ``"final": True`` with the complete tables, equal to the result's).
     All numeric work runs with one torch thread per job (``jobs`` Python threads over maps and W2
     pairs), which is fastest when cores are shared.
+    ``executor``: "local" (default: threads of this process) or "ray" (Ray tasks, on the cluster at
+    ``address``: "auto", "ray://HOST:PORT", or None for a Ray started on this machine), or an
+    executor object (:mod:`backend.evaluation.executors`, left open); the tables are the same.
     """
+    from .executors import make_executor
+
+    ex, owned = make_executor(executor, jobs=jobs, address=address)
+    try:
+        return _evaluate(ex, maps, options, preset, modes, queries, templates, subsample, seed, resolutions, encoder,
+                         force_encoder, jobs, progress, partial, kw)
+    finally:
+        if owned:
+            ex.close()
+
+
+def _evaluate(ex, maps, options, preset, modes, queries, templates, subsample, seed, resolutions, encoder,
+              force_encoder, jobs, progress, partial, kw) -> EvalResult:
+    """:func:`evaluate` on executor ``ex``."""
     with torch_threads(1):
         t_start = time.perf_counter()
         if not maps:
@@ -302,7 +320,7 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
 
         # 1. the distinctness sets of every map (the intra panel), 2. the W2 pairs (the W2 panels, in
         # blocks), 3. the queries and the resolution sweep: a page shows the first panels early
-        sets_t = _each_map(lambda k: _sets_of(maps[k], names[k], opts, plan.stage("sets", k)), maps, names, jobs)
+        sets_t = ex.sets(maps, names, opts, plan)
         plan.finish("sets")
         sets = [s for s, _ in sets_t]
         intra = [r for s in sets for r in s.intra]
@@ -314,8 +332,7 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
         def inter_partial(im: InterMap) -> None:
             partial({"stage": "w2", "intra": intra, "inter_pairs": im.pairs, "inter_summary": im.summary})
 
-        inter = inter_map(maps, names, sets, opts, jobs=jobs, progress=plan.stage("w2"),
-                          partial=None if partial is None else inter_partial)
+        inter = ex.w2(maps, names, sets, opts, plan.stage("w2"), None if partial is None else inter_partial)
         plan.finish("w2")
         if partial is not None:
             partial({"stage": "w2", "intra": intra, "inter_pairs": inter.pairs, "inter_summary": inter.summary,
@@ -325,8 +342,7 @@ def evaluate(maps: Sequence[LatentMap], *, options: EvalOptions | None = None, p
         # a query pass keeps its map's features resident: with a big map, one map at a time (the
         # query products run on the product workers' threads anyway)
         q_jobs = 1 if max(m.features.nbytes for m in maps) > BIG_MAP_BYTES else jobs
-        qr = _each_map(lambda k: _queries_of(maps[k], names[k], qs, encs[k], opts, force_encoder,
-                                             plan.stage("queries", k), built[k]), maps, names, q_jobs)
+        qr = ex.queries(maps, names, qs, encoder, encs, opts, force_encoder, plan, built, q_jobs)
         plan.finish("queries")
         per = [MapRun(rows, sets[k], sw, {"queries": sec["queries"], "distinctness_sets": sets_t[k][1],
                                           "resolution": sec["resolution"]})
