@@ -91,7 +91,13 @@ def register(sub) -> None:
     p.add_argument("--encoder", default=None, help="text encoder id (default: each map's recorded encoder)")
     p.add_argument("--force-encoder", action="store_true",
                    help="accept an encoder whose id differs from the maps' (same dimension required)")
-    p.add_argument("--jobs", type=int, default=1, help="threads over maps and W2 pairs (default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="threads over maps and W2 pairs (default 1; local executor)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local (default): threads of this process; ray: Ray tasks where the maps are, on this "
+                        "machine or a cluster (the optional 'ray' extra; docs/cluster.md). Same results")
+    p.add_argument("--address", default=None, metavar="auto|ray://HOST:PORT|HOST:PORT",
+                   help="with --executor ray: the Ray cluster to join ('auto': the one started on this node with "
+                        "'ray start'); default: start a Ray on this machine for the run")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG/SVG figures (report.html is still written)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     p.set_defaults(func=run)
@@ -108,6 +114,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     if args.jobs < 1:
         raise LSMError(f"--jobs must be >= 1, got {args.jobs}", field="--jobs")
+    if args.address is not None and args.executor != "ray":
+        raise LSMError("--address needs --executor ray", field="--address")
     out = check_target(args.out, field="--out", directory=True, probe=True)  # before the work, not after it
     paths = find_maps(args.maps)
     maps = [read_map(probe(p), mmap=True) for p in paths]
@@ -123,6 +131,7 @@ def run(args) -> int:
                        subsample="default" if args.subsample is False else args.subsample, seed=args.seed,
                        resolutions=args.resolutions, encoder=args.encoder,
                        force_encoder=args.force_encoder, jobs=args.jobs, progress=sub,
+                       executor=args.executor, address=args.address,
                        **{c.name: getattr(args, c.name) for c in CONVENTIONS if c.name not in EXPLICIT})
         with staged_output(out) as tmp:  # every file in a temporary folder, moved in at the end
             write_results(res, tmp)

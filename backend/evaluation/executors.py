@@ -296,9 +296,9 @@ class RayExecutor:
         self.ray = ray
         self.owned = False
         if not ray.is_initialized():
-            kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-            if address is None:
-                kw["num_cpus"] = num_cpus
+            kw = dict(log_to_driver=False)  # task errors come back as exceptions; worker logs stay in Ray's log folder
+            if address is None:  # a Ray of our own: no dashboard (it is not needed, and costs a core for seconds)
+                kw.update(num_cpus=num_cpus, include_dashboard=False, configure_logging=False)
             kw.update(init or {})
             try:
                 ray.init(address=address, **kw)
