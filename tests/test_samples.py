@@ -334,7 +334,10 @@ def test_finding_queries_on_sofas(findings, minilm):
     part of it, in a mask that is mostly something else. VLMaps querying (against "other"): both cover the sofa,
     openscene-sim's mask is far larger (its weak "other": the low precision of that finding). "striped" (a
     pattern: cushions, a towel, curtains) gives vlmaps-sim nearly nothing and openscene-sim a few % of the map,
-    mostly false positives; "relax" finds nothing with either."""
+    mostly false positives. "relax" (an affordance word no caption contains) against "other": vlmaps-sim nearly
+    nothing; openscene-sim, whose features carry what things are for (``affordance_weight``), the sofa and more
+    than as much again of other things (beds, armchairs, cushions); in threshold mode nothing with either (its
+    cosines stay below 0.25)."""
     out, rows, _, _, _ = findings
     maps = {r["method"]: read_map(out / r["file"]) for r in rows if r["house"] == "house00" and r["cell_size"] == 0.05}
     tau = option("threshold").default
@@ -347,15 +350,20 @@ def test_finding_queries_on_sofas(findings, minilm):
         got = {meth: _found(m, q, minilm, "vlmaps", m.labels == SOFA) for meth, m in maps.items()}
         assert got[VL][0] >= 0.9 and got[OS][0] >= 0.9, (q, got)
         assert got[OS][2] > 2 * got[VL][2], (q, got)
-    striped = {}
+    striped, relax = {}, {}
     for meth, m in maps.items():
         inst = [row[0] for row in m.meta.extra["objects"] if "striped" in row[2]]
         striped[meth] = _found(m, "striped", minilm, "vlmaps", np.isin(m.instances, inst))
-        for mode in ("vlmaps", "threshold"):
-            assert _found(m, "relax", minilm, mode, m.labels == SOFA)[2] < 0.01, (meth, mode)
+        relax[meth] = _found(m, "relax", minilm, "vlmaps", m.labels == SOFA)
+        assert _found(m, "relax", minilm, "threshold", m.labels == SOFA)[2] < 0.01, meth
     # vlmaps-sim: next to nothing; openscene-sim: the striped things and more than as much again of other things
     assert striped[VL][2] < 0.002 and striped[OS][2] > max(0.01, 5 * striped[VL][2]), striped
     assert striped[OS][1] < 0.5 and striped[OS][2] * (1 - striped[OS][1]) > 0.01, striped
+    # "relax": vlmaps-sim next to nothing; openscene-sim most of the sofa, in a mask mostly of other things
+    assert relax[VL][2] < 0.002 and relax[OS][2] > max(0.01, 5 * relax[VL][2]), relax
+    assert relax[OS][0] >= 0.7 and relax[OS][1] < 0.5 and relax[OS][2] * (1 - relax[OS][1]) > 0.01, relax
+    m = maps[OS]  # the other things are the places to rest: most of the bed's voxels are in the mask too
+    assert _found(m, "relax", minilm, "vlmaps", m.labels == mpcat40().id_of("bed"))[0] >= 0.5, relax
 
 
 def test_unknown_method_and_bad_cell_size(one_room, minilm, tmp_path):

@@ -316,6 +316,74 @@ GROUP_LABEL = {
     "hanging_clothes": "clothes", "books": "objects",
 }
 
+# What an object is for, as the captions of images of it say ("people relaxing on the sofa"): one phrase
+# per style group, written without other category names. ``affordance_weight`` blends its embedding into
+# a method's view of the object (openscene-sim: OpenScene distils OpenSeg, which learnt from image captions
+# that describe use; LSeg's closed label names do not). Embedded in one fixed batch of its own
+# (:data:`AFFORDANCE_TEXTS`), outside the caption vocabulary.
+AFFORDANCES: dict[str, str] = {
+    "wall": "a wall that divides the rooms",
+    "tiled_wall": "a wall that is easy to wipe clean",
+    "floor": "the ground people walk on",
+    "tiled_floor": "a surface that is easy to mop",
+    "ceiling": "the top of the room overhead",
+    "door": "a way to walk through into another room",
+    "window": "an opening that lets daylight in",
+    "sofa": "a place to lie back and relax",
+    "cushion": "something soft to lean on and relax",
+    "pillow": "something soft to rest your head on",
+    "chair": "a seat to sit on while eating",
+    "office_chair": "a seat to sit on while working",
+    "armchair": "a comfy seat to sit and relax in",
+    "table": "a place to eat meals at",
+    "coffee_table": "a low surface to put drinks on",
+    "desk": "a place to work and study at",
+    "picture": "art to look at",
+    "cabinet": "a place to store things in",
+    "kitchen_cabinet": "a place to keep dishes and food",
+    "wall_cabinet": "a place to keep plates and glasses",
+    "wardrobe": "a place to hang up clothes",
+    "nightstand": "a place to put a book down at night",
+    "vanity": "storage for soap and toiletries",
+    "filing_cabinet": "a place to keep documents",
+    "chest_of_drawers": "a place to fold clothes away",
+    "plant": "greenery to water",
+    "sink": "a basin to wash your hands in",
+    "kitchen_sink": "a basin to wash the dishes in",
+    "toilet": "a place to use the loo",
+    "stool": "a small seat to perch on",
+    "towel": "cloth to dry yourself with",
+    "mirror": "glass to look at yourself in",
+    "tv": "a screen to watch films on",
+    "monitor": "a screen to work on",
+    "shower": "a place to wash under running water",
+    "bathtub": "a tub to soak in a long warm bath",
+    "counter": "a worktop to prepare food on",
+    "fireplace": "a fire to warm up by",
+    "ceiling_lamp": "a light that lights up the room",
+    "floor_lamp": "a light to read by",
+    "desk_lamp": "a light to work by",
+    "shelving": "a place to keep books",
+    "blinds": "slats that keep the sun out",
+    "curtain": "fabric to draw at night",
+    "seating": "a seat to put your feet up on",
+    "board_panel": "a surface to pin notes on",
+    "furniture": "a surface to put things on",
+    "coat_rack": "a place to hang coats",
+    "appliances": "a machine that keeps food cold",
+    "oven": "a machine to bake food in",
+    "microwave": "a machine to heat food up",
+    "washing_machine": "a machine to wash laundry",
+    "clothes": "things to wear",
+    "hanging_clothes": "things to wear",
+    "books": "stories to read",
+    "objects": "small things to keep on a shelf",
+    "misc": "metal to hang things on",
+    "gym_equipment": "equipment to work out with",
+    "bed": "a place to sleep, rest and relax",
+}
+AFFORDANCE_TEXTS = tuple(dict.fromkeys(AFFORDANCES.values()))
+
 # Which object wins a voxel that several objects' surfaces pass through: higher first
 # (then the larger surface area in the voxel). Structure < openings < furniture < things on them.
 PRIORITY = {

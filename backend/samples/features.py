@@ -9,7 +9,10 @@ stored feature is
 
 - e_k, what the method makes of object k: its caption embedding (unit rows of the real text encoder)
   drawn towards the prototype of its kind (``prototype_weight``: the mean embedding of every style of
-  its group; a 3D network loses colour and material), then towards the embedding of its class name
+  its group; a 3D network loses colour and material), then towards the embedding of what it is for
+  (``affordance_weight``: its group's phrase in :data:`catalogue.AFFORDANCES`, "a place to lie back
+  and relax"; OpenScene distils OpenSeg, which learnt from image captions that say what people do
+  with things), then towards the embedding of its class name
   (``name_weight``: a closed-vocabulary classifier such as LSeg), then mixed with the same of the
   most similar caption of another label by a share drawn in [0, g confusion] per object (whole-object
   confusion of look-alikes).
@@ -70,7 +73,7 @@ from ..errors import LSMError
 from ..labels import mpcat40
 from ..progress import Progress, tick
 from ..threads import torch_threads
-from .catalogue import STYLES, all_captions, label_of_group
+from .catalogue import AFFORDANCES, AFFORDANCE_TEXTS, STYLES, all_captions, label_of_group
 from .houses import House
 from .params import METHODS, SimParams
 from .voxelise import Voxels
@@ -317,15 +320,19 @@ def _simulate_features(house, vox, method, encoder, seed, params, progress):
     emb = caption_embeddings(encoder)
     dim = encoder.dim
     objs = house.objects
-    nu, pi, zeta = g("name_weight"), g("prototype_weight"), g("confusion")
+    nu, pi, zeta, af = g("name_weight"), g("prototype_weight"), g("confusion"), g("affordance_weight")
     names = _texts_unit(encoder, GROUP_NAMES) if nu > 0 else {}
+    uses = _texts_unit(encoder, AFFORDANCE_TEXTS) if af > 0 else {}
 
     def look(caption: str, group: str) -> np.ndarray:
-        """An object's embedding as the method sees it: its caption, drawn towards its class name
-        (closed-vocabulary training) and towards its kind's shape prototype (a 3D network)."""
+        """An object's embedding as the method sees it: its caption, drawn towards its kind's shape
+        prototype (a 3D network), towards what it is for (caption-trained features) and towards its
+        class name (closed-vocabulary training)."""
         v = emb[caption]
         if pi > 0:
             v = (1 - pi) * v + pi * _prototype(emb, group)
+        if af > 0:
+            v = (1 - af) * v + af * uses[AFFORDANCES[group]]
         if nu > 0:
             v = (1 - nu) * v + nu * names[group_name(group)]
         return v / np.linalg.norm(v)

@@ -152,6 +152,12 @@ class SimParams:
         "LSeg is trained as a classifier whose weights are the text embeddings of its label names, so its "
         "pixel features gather around those names; OpenSeg, OpenScene's teacher, learns from captions",
         _pm(0.75, 0), "method")
+    affordance_weight: dict[str, float] = _doc(
+        "share of an object's embedding that is the embedding of what it is for (its style group's phrase in "
+        "catalogue.AFFORDANCES: \"a place to lie back and relax\", \"a place to eat meals at\"): OpenScene distils "
+        "OpenSeg, which learnt from image captions that say what people do with things, so an affordance word "
+        "no object caption contains (\"relax\") lights up sofas, armchairs, cushions and beds, and more; LSeg's "
+        "closed label names carry no such phrase", _pm(0, 0.45), "method")
     context_weight: dict[str, float] = _doc(
         "share of a voxel's object term taken from its surroundings: the area-weighted mean caption embedding "
         "of everything within about context_sigma_m (image-based features see the whole image around a pixel, "
