@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 
 BASIS_VERSION = 1
 # Maps with fewer feature values than this use the full product (it is fast enough; no basis is made).
-MIN_VALUES = 1 << 24
+MIN_VALUES = 1 << 27  # 134M values (262k x 512); the sample maps (135k x 384 = 52M) are faster without it
 MAX_RANK, MIN_RANK = 64, 8
 # The basis keeps this fraction of the sample's energy (capped by MAX_RANK).
 ENERGY = 0.997
