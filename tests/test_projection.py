@@ -262,6 +262,8 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     n = int(page.get_attribute("#projection-card", "data-selected"))
     sel = call(dash, page, "GET", "/api/selection").json()
     assert n > 0 and sel["n_selected"] == n
+    # one request; the panel ends with the session's selection event or the request's answer, whichever is first
+    assert card("data-path") == "select" and card("data-requests") == "1" and card("data-updated") == "selected"
     page.wait_for_selector("#selection-info:not(.hidden)", timeout=30_000)
     t0 = time.time()
     while near(view_pixels(page), C.SELECTION, tol=25) < before + 50:
@@ -278,15 +280,25 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     page.wait_for_function("document.querySelector('#voxel-info').dataset.row", timeout=30_000)
     row = page.get_attribute("#voxel-info", "data-row")
     page.wait_for_function(f"document.querySelector('#projection-card').dataset.pickRow === '{row}'", timeout=30_000)
-    mark = page.evaluate("(() => { const d = document.getElementById('proj-plot').data; const t = d[d.length - 1];"
-                         " return [t.name, t.x, t.y]; })()")
-    # marked from the pick event and the coordinates already in the page: no request, only the mark restyled
+    n_traces = page.evaluate("document.getElementById('proj-plot').data.length")
+    # marked from the pick event and the coordinates already in the page: no request, no plotly call (the mark is
+    # an element over the plot, placed by the axes' own data -> pixel conversion)
     assert card("data-path") == "mark" and card("data-requests") == "0"
     asked = page.evaluate("performance.getEntriesByType('resource').filter(e => e.name.includes('/api/projection/point')).length")
     assert asked == 0
     pt = call(dash, page, "GET", f"/api/projection/point?map_id=room01_sim-a&row={row}").json()
-    assert mark[0] == "picked voxel" and mark[1] == [pytest.approx(pt["x"], abs=1e-4)] \
-        and mark[2] == [pytest.approx(pt["y"], abs=1e-4)]
+    mark = _mark(page)
+    assert mark["visible"] and mark["row"] == row
+    assert mark["x"] == pytest.approx(pt["x"], abs=1e-4) and mark["y"] == pytest.approx(pt["y"], abs=1e-4)
+    assert mark["centre"] == pytest.approx(mark["expected"], abs=1.0)  # drawn where plotly draws that point
+    # zoomed so that the voxel lies outside the axes: the mark hides; autorange again: it is back in place
+    page.evaluate(f"Plotly.relayout('proj-plot', {{'xaxis.range': [{pt['x'] + 10}, {pt['x'] + 11}]}})")
+    page.wait_for_function("document.getElementById('proj-mark').classList.contains('hidden')", timeout=10_000)
+    page.evaluate("Plotly.relayout('proj-plot', {'xaxis.autorange': true, 'yaxis.autorange': true})")
+    page.wait_for_function("!document.getElementById('proj-mark').classList.contains('hidden')", timeout=10_000)
+    mark = _mark(page)
+    assert mark["centre"] == pytest.approx(mark["expected"], abs=1.0)
+    assert page.evaluate("document.getElementById('proj-plot').data.length") == n_traces  # no trace for the mark
     mark_ms = card("data-update-ms")
     shot(page, "proj_02_pick")
     assert session(dash, page)["viewer_clients"] >= 1
@@ -302,6 +314,18 @@ def test_projector_panel_linked_to_the_3d_view(page, dash):
     assert call(dash, page, "GET", "/api/selection").json() is None
     print(f"projector: recolour {recolour_ms} ms, pick mark {mark_ms} ms in the page; test {time.time() - t_start:.1f} s")
     assert time.time() - t_start < 60
+
+
+def _mark(page) -> dict:
+    """The pick mark over the projector's plot: its voxel, whether it shows, its centre and where plotly puts that
+    point (axes' offset + data -> pixel), in pixels of the plot element."""
+    return page.evaluate("""(() => {
+      const mk = document.getElementById('proj-mark'), el = document.getElementById('proj-plot');
+      const fl = el._fullLayout, r = mk.getBoundingClientRect(), p = el.getBoundingClientRect();
+      const x = Number(mk.dataset.x), y = Number(mk.dataset.y);
+      return { visible: !mk.classList.contains('hidden') && r.width > 0, row: mk.dataset.row, x, y,
+               centre: [r.left + r.width / 2 - p.left, r.top + r.height / 2 - p.top],
+               expected: [fl.xaxis._offset + fl.xaxis.l2p(x), fl.yaxis._offset + fl.yaxis.l2p(y)] }; })()""")
 
 
 def test_projector_selection_reaches_the_viewer_once(dash, maps):

@@ -53,10 +53,35 @@ export function openEvents(handlers) {
 }
 
 /** The 3D view of this session: viser's page under /viewer/s/<sid>/ (its websocket is then
- * /viewer/s/<sid>, which the server ties to this session), with an initial camera if given. */
-export function viewerSrc(cam) {
-  let src = `/viewer/s/${SID}/?hideViserLogo`;
+ * /viewer/s/<sid>, which the server ties to this session), with an initial camera if given;
+ * ``origin`` (e.g. "http://localhost:8000") loads it from another origin of this server. */
+export function viewerSrc(cam, origin = "") {
+  let src = `${origin}/viewer/s/${SID}/?hideViserLogo`;
   if (cam) src += `&initialCameraPosition=${cam.position.join(",")}&initialCameraLookAt=${cam.look_at.join(",")}`
     + `&initialCameraUp=${cam.up.join(",")}`;
   return src;
+}
+
+const LOOPBACK_TWIN = { "localhost": "127.0.0.1", "127.0.0.1": "localhost", "[::1]": "localhost" };
+
+/** The origin to load the 3D view from: "" (this page's) unless the page was opened with ``?viewer=isolated`` on
+ * a loopback name, then the other loopback name of the same server (localhost <-> 127.0.0.1): a cross-site
+ * iframe, which Chromium's and Firefox's site isolation run in a renderer process of its own, so the software-
+ * WebGL frames of the 3D view (about 0.3 s each on the main thread of the process that draws them) no longer
+ * hold the page's main thread. Only when that origin answers without this page's cookies (a tiny image, no
+ * token needed: a server started with a token needs its cookie, which a cross-site frame does not send), else
+ * this page's origin; a page opened via any other host name always loads it from its own origin. */
+export async function viewerOrigin(search = location.search, loc = location) {
+  if (new URLSearchParams(search).get("viewer") !== "isolated") return "";
+  const twin = LOOPBACK_TWIN[loc.hostname];
+  if (!twin) return "";
+  const origin = `${loc.protocol}//${twin}${loc.port ? ":" + loc.port : ""}`;
+  const ok = await new Promise((resolve) => {
+    const img = new Image();
+    const t = setTimeout(() => resolve(false), 2000);
+    img.onload = () => { clearTimeout(t); resolve(true); };
+    img.onerror = () => { clearTimeout(t); resolve(false); };
+    img.src = `${origin}/static/probe.svg?${Date.now()}`;
+  });
+  return ok ? origin : "";
 }

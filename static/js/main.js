@@ -1,12 +1,14 @@
 /* LSM Inspector page: start-up and the wiring between the panels (ES modules, no build step, no CDN).
 
-Start-up: the schema, label set, maps and status from the server; the widgets built from the
-schema at their defaults; then the state in the link (if any) applied to this tab's fresh
-session: maps, camera, colouring, height cut, the query, and the presenter to follow.
+Start-up: the 3D view starts loading first (viser's page, its websocket and the map's points take
+the longest; the viewer's connection makes the tab's session and shows its default map, and a link's
+camera is its initial camera); meanwhile the schema, label set, maps and status from the server; the
+widgets built from the schema at their defaults; then the state in the link (if any) applied to this
+tab's fresh session: maps, camera, colouring, height cut, the query, and the presenter to follow.
 */
 
 import { api, openEvents, SID } from "./api.js";
-import { UI, on, parseLink, resetToDefaults, updateHash, linkString } from "./store.js";
+import { UI, linkCamera, on, parseLink, resetToDefaults, updateHash, linkString } from "./store.js";
 import { buildForm, runQuery, showValues } from "./query.js";
 import { renderResult } from "./metrics.js";
 import { buildColourBar, renderLegend, setColour } from "./legend.js";
@@ -16,7 +18,7 @@ import { loadClasses, markCurrent } from "./classes.js";
 import { refreshEval } from "./distinctness.js";
 import { renderPick, renderSelection } from "./voxels.js";
 import { bindExports } from "./exports.js";
-import { bindProjection, markPick } from "./projection.js";
+import { bindProjection, markPick, projectionSelection } from "./projection.js";
 import { bindFollow, onFollowEvent, onQueryEvent, startFollowing } from "./follow.js";
 import { $, toast, usePalette } from "./util.js";
 
@@ -33,7 +35,7 @@ on("view", () => refreshEval());
 function listen() {
   openEvents({
     pick: (d) => { renderPick(d); markPick(d); },
-    selection: renderSelection,
+    selection: (s) => { renderSelection(s); projectionSelection(s); },
     camera: (c) => { UI.camera = c; updateHash(); },
     status: showStatus,
     job: (j) => {
@@ -47,6 +49,7 @@ function listen() {
 
 // ------------------------------------------------------------------------------------------ start-up
 async function init() {
+  loadViewer(linkCamera(location.hash));  // first: before the page's own start-up requests
   let schema = null, schemaError = null;
   try {
     const [labels, maps, status, sch, sess] = await Promise.all([
@@ -82,7 +85,6 @@ async function init() {
 
   listen();
   await setView();
-  loadViewer(h.cam);
   if (h.cam) {
     UI.camera = h.cam;
     try { await api("POST", "/api/camera", h.cam); } catch (e) { /* the viewer is not connected yet: its initial camera is the link's */ }

@@ -242,17 +242,24 @@ function traces() {
         customdata: take(d.rows, idx), marker: { color: col, size: 3, opacity: 0.8 }, hovertemplate: `${name}<br>row %{customdata}<extra></extra>` });
   }
   if (P.by === "gt" || P.scores) note("Lasso or box: those voxels light up in the 3D view. Click a voxel in 3D: it is marked here.");
-  const pk = P.pick;
-  out.push(pickTrace(pk));
   return out;
 }
 
-/** The picked voxel's mark: the 3D view's highlight colour, never dimmed by a selection in the plot; a gl trace
- * like the points (plotly draws gl traces above the svg ones). */
-function pickTrace(pk) {
-  return { type: "scattergl", mode: "markers", name: "picked voxel", x: pk ? [pk.x] : [], y: pk ? [pk.y] : [],
-    marker: { symbol: "star", size: 17, color: colour("highlight") || "#ffd700", line: { width: 1.5, color: "#000" } },
-    unselected: { marker: { opacity: 1 } }, selected: { marker: { opacity: 1 } }, hoverinfo: "skip", showlegend: !!pk };
+/** The picked voxel's mark (a star in the 3D view's highlight colour) is an element over the plot, placed with
+ * the axes' own data -> pixel conversion, not a plotly trace: restyling a trace re-renders the whole WebGL plot
+ * (0.15-0.3 s of the page's main thread per pick on software WebGL), moving an element costs nothing. Placed
+ * again after every redraw, zoom or pan (plotly_afterplot), hidden when the voxel lies outside the axes. */
+function placeMark() {
+  const el = $("#" + PLOT), mk = $("#proj-mark"), pk = P.pick, fl = el._fullLayout;
+  const xa = fl && fl.xaxis, ya = fl && fl.yaxis;
+  if (!pk || !el.data || !xa || !ya || !xa.l2p || !ya.l2p) { mk.classList.add("hidden"); delete mk.dataset.x; delete mk.dataset.y; return; }
+  const px = xa.l2p(pk.x), py = ya.l2p(pk.y);
+  const inside = px >= 0 && px <= xa._length && py >= 0 && py <= ya._length;
+  mk.style.left = `${(xa._offset + px).toFixed(1)}px`;
+  mk.style.top = `${(ya._offset + py).toFixed(1)}px`;
+  mk.dataset.x = String(pk.x); mk.dataset.y = String(pk.y); mk.dataset.row = String(pk.row);
+  mk.querySelector("title").textContent = `picked voxel (row ${pk.row})`;
+  mk.classList.toggle("hidden", !inside);
 }
 
 async function draw(t0, what) {
@@ -267,6 +274,7 @@ async function draw(t0, what) {
   if (P.clearSel) { layout.selections = []; P.clearSel = false; }
   await Plotly.react(el, traces(), layout, CFG);
   P.drawn = drawnKey();
+  placeMark();
   done(t0, what, "react");
 }
 
@@ -301,14 +309,14 @@ async function repaint(t0) {
 
 /** Mark the voxel picked in the 3D view (a `pick` event of the session): its place comes from the voxels'
  * coordinates already in the page (no request; /api/projection/point only before they arrived), and only the
- * mark trace is restyled. */
+ * mark element moves (no plotly call). */
 export async function markPick(d) {
   if (!P.visible) { P.pickEvent = d; return; }
   if (!P.data || !window.Plotly) return;
   const el = $("#" + PLOT), t0 = performance.now();
   P.nreq = 0;
   if (!d || !d.hit || d.map_id !== P.data.map_id) {
-    if (P.pick) { P.pick = null; if (el.data) await Plotly.restyle(el, { x: [[]], y: [[]], showlegend: false }, [el.data.length - 1]); done(t0, "unmarked", "mark"); }
+    if (P.pick) { P.pick = null; placeMark(); done(t0, "unmarked", "mark"); }
     return;
   }
   let xy = placeOf(d.row);
@@ -319,7 +327,7 @@ export async function markPick(d) {
     xy = [p.x, p.y];
   }
   P.pick = { row: d.row, x: xy[0], y: xy[1] };
-  if (el.data) await Plotly.restyle(el, { x: [[xy[0]]], y: [[xy[1]]], showlegend: true }, [el.data.length - 1]);  // only the mark moves
+  if (el.data) placeMark();  // only the mark moves
   else { await draw(t0, "drawn"); }
   $("#projection-card").dataset.pickRow = String(d.row);
   done(t0, "marked", "mark");
@@ -333,16 +341,35 @@ async function selected(ev) {
   if (!poly || poly.length < 3) return;
   if (poly.length > 1000) { const k = Math.ceil(poly.length / 1000); poly = poly.filter((_, i) => i % k === 0); }
   const t0 = performance.now();
+  const sel = { t0, done: false, sent: performance.now() };
+  P.selecting = sel;
   try {
     P.nreq = 0;
     const r = await timed("POST", "/api/projection/selection", { polygon: poly, method: P.method });
-    const card = $("#projection-card");
-    card.dataset.selected = String(r.n_selected);
-    note(r.scope === "map"
-      ? `${fmtInt(r.n_selected)} voxels of the map lie inside the region (every voxel, not only the plotted ones): lit in the 3D view.`
-      : `${fmtInt(r.n_selected)} plotted voxels inside the region: lit in the 3D view.`);
-    done(t0, "selected", "select");
-  } catch (e) { toast(e.message); }
+    if (P.selecting === sel) P.selecting = null;
+    if (!sel.done) { sel.done = true; showSelected(r.n_selected, r.scope, t0); }
+    else { P.requestMs = 0; P.serverMs = null; P.nreq = 0; }  // ended by the event: this answer only confirms it
+  } catch (e) { if (P.selecting === sel) P.selecting = null; toast(e.message); }
+}
+
+/** The panel's selection is done when its count is known: from the session's `selection` event (published
+ * before the server draws the 3D overlay, whose software-WebGL frames may hold this page's main thread while
+ * the POST's answer waits behind them) or from that answer, whichever comes first. */
+function showSelected(n, scope, t0) {
+  $("#projection-card").dataset.selected = String(n);
+  note(scope === "map"
+    ? `${fmtInt(n)} voxels of the map lie inside the region (every voxel, not only the plotted ones): lit in the 3D view.`
+    : `${fmtInt(n)} plotted voxels inside the region: lit in the 3D view.`);
+  done(t0, "selected", "select");
+}
+
+/** A `selection` event of the session: the one this panel's request made ends its update at once. */
+export function projectionSelection(s) {
+  const sel = P.selecting;
+  if (!sel || sel.done || !s || s.source !== "projection") return;
+  sel.done = true;
+  P.requestMs = performance.now() - sel.sent; P.nreq = 1;
+  showSelected(s.n_selected, P.method === "pca" ? "map" : "subsample", sel.t0);
 }
 
 function hasSelection() {
@@ -368,7 +395,8 @@ export function bindProjection() {
   const hook = () => {
     if (!el.on) { setTimeout(hook, 300); return; }
     el.on("plotly_selected", selected);
-    el.on("plotly_relayout", (r) => { if (r && r.dragmode) P.dragmode = r.dragmode; });
+    el.on("plotly_relayout", (r) => { if (r && r.dragmode) P.dragmode = r.dragmode; placeMark(); });
+    el.on("plotly_afterplot", placeMark);
     el.on("plotly_deselect", () => api("DELETE", "/api/selection").catch(() => {}));
   };
   hook();

@@ -164,6 +164,12 @@ export function updateHash() { history.replaceState(null, "", "#" + linkString()
 
 /** Read a link: {map, cmp, q, mode, values, col, hcut, cam, follow, errors}. Option values are
  * checked against the schema; a bad one is left out and named in `errors`. */
+/** The camera of a link (null without one): read before the schema arrives, so the 3D view can start loading at once. */
+export function linkCamera(hash) {
+  const p = new URLSearchParams(String(hash).replace(/^#/, ""));
+  return p.has("cam") ? camFromString(p.get("cam")) : null;
+}
+
 export function parseLink(hash) {
   const p = new URLSearchParams(String(hash).replace(/^#/, ""));
   const out = { values: {}, errors: [] };

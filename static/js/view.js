@@ -1,7 +1,7 @@
 /* The map pickers, the encoder badge, the 3D view (this session's viser page), its height cut,
 camera presets and look (shading, RGB tint, point size, background). */
 
-import { api, viewerSrc } from "./api.js";
+import { api, viewerOrigin, viewerSrc } from "./api.js";
 import { UI, emit, on, updateHash } from "./store.js";
 import { renderLegend, renderPoints } from "./legend.js";
 import { $, $$, debounce, esc, fmtInt, toast, busy } from "./util.js";
@@ -72,11 +72,14 @@ function styleViewer() {
   } catch (e) { /* not loaded yet */ }
 }
 
-/** Load this session's 3D view, with a camera from a link if there is one. */
-export function loadViewer(cam) {
+/** Load this session's 3D view, with a camera from a link if there is one (from this page's origin, or with
+ * ``?viewer=isolated`` from its cross-site loopback twin: api.js viewerOrigin). */
+export async function loadViewer(cam) {
   const f = $("#viewer");
-  f.addEventListener("load", styleViewer, { once: true });
-  f.src = viewerSrc(cam);
+  const origin = await viewerOrigin();
+  f.dataset.origin = origin || location.origin;
+  f.addEventListener("load", styleViewer, { once: true });  // a cross-site view cannot be styled from here
+  f.src = viewerSrc(cam, origin);
 }
 
 /** Show a style answer in the view options (and the point budget's status line). */
