@@ -78,7 +78,10 @@ from .houses import House
 from .params import METHODS, SimParams
 from .voxelise import Voxels
 
-CHUNK = 32768
+# voxels per chunk: its float32 temporaries (8192 x 384 x 4 B = 12.6 MB) stay below glibc's mmap threshold,
+# so they are reused from the heap instead of being mapped and zero-filled anew for every chunk (at 32768
+# that cost as much system time as the arithmetic); rows do not depend on it (same bytes)
+CHUNK = 8192
 _EMB: dict[str, dict[str, np.ndarray]] = {}
 _SVD: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 _TEXT: dict[tuple, dict[str, np.ndarray]] = {}
