@@ -5,6 +5,7 @@ behaviour (``3d-dense``) kept as it was, and the floor / wall recall of a 0.02 m
 
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
@@ -243,6 +244,29 @@ def test_thin_random_scenes_over_many_tiles_equal_the_dense_reference(seed, cell
                           rng.random(shape) < 0.05)
     for pp in (PostProcess(), PostProcess(threshold=False, dilation=False), PostProcess(closing=False)):
         assert np.array_equal(_on(occ, mask, pp, cell), dense_reference(occ, mask, pp, cell)), pp
+
+
+def test_blur_batches_in_parallel_equal_the_dense_reference(monkeypatch):
+    """Tiles cut into many small batches, run by the product workers at once (each writes its own
+    voxels): the same masks as the dense reference."""
+    module = sys.modules["backend.query.postprocess"]  # (backend.query.postprocess is also the function's name)
+    monkeypatch.setattr(module, "_CHUNK", 300)
+    calls = []
+    real = module.parallel_blocks
+    monkeypatch.setattr(module, "parallel_blocks", lambda n, rows, job: (calls.append(n), real(n, rows, job)))
+    rng = np.random.default_rng(7)
+    shape = (70, 60, 40)
+    occ = np.zeros(shape, bool)
+    for a in range(3):
+        for _ in range(3):
+            sl = [slice(2, s - 2) for s in shape]
+            sl[a] = int(rng.integers(2, shape[a] - 2))
+            occ[tuple(sl)] = True
+    occ |= rng.random(shape) < 0.003
+    mask = occ & (rng.random(shape) < 0.4)
+    for cell in (0.05, 0.02):
+        assert np.array_equal(_on(occ, mask, PostProcess(), cell), dense_reference(occ, mask, PostProcess(), cell))
+    assert min(calls) > 4  # many batches each time
 
 
 def test_cost_follows_the_voxels_near_the_mask():

@@ -28,6 +28,7 @@ from scipy import ndimage
 
 from ..errors import LSMError
 from ..latent_map import LatentMap
+from ..products import parallel_blocks
 from .params import PostProcess, Steps
 
 _MAX_KEY = 2 ** 62  # linear keys of a box must fit in int64
@@ -171,12 +172,13 @@ def _near(indices: np.ndarray, mask: np.ndarray, reach: int) -> np.ndarray:
     mc = np.stack(np.unravel_index(mb, tuple(int(d) for d in dims)), axis=1)
     cand = np.unique(np.concatenate([_linear(mc + np.array(o), dims)
                                      for o in itertools.product((-1, 0, 1), repeat=3)]))
-    return np.flatnonzero(_member(cand, key) >= 0)
+    return np.flatnonzero(_present(cand, key, dims))
 
 
 class _Voxels:
     """A set of occupied voxels sorted by linear key in their box (one empty cell of margin, so a
-    neighbour key never wraps): 6-neighbour lookups by binary search."""
+    neighbour key never wraps) and their 6-neighbour table (made once: two binary searches of
+    sorted keys, the z neighbours by adjacency), so each step of a spread is a gather."""
 
     def __init__(self, idx: np.ndarray):
         loc = idx.astype(np.int64) - (idx.min(axis=0).astype(np.int64) - 1)
@@ -184,14 +186,23 @@ class _Voxels:
         _check_box(dims)
         keys = _linear(loc, dims)
         self.order = np.argsort(keys, kind="stable")
-        self.keys = keys[self.order]
+        self.keys = keys = keys[self.order]
         self.loc = loc[self.order]  # coordinates >= 1
-        s = np.array([dims[1] * dims[2], dims[2], 1], dtype=np.int64)
-        self._steps = np.concatenate([s, -s])
+        n = len(keys)
+        # nbr[i, j]: the row of voxel i's neighbour along +x, +y, +z (j = 0, 1, 2) and -x, -y, -z (3, 4, 5), or -1
+        self.nbr = nbr = np.full((n, 6), -1, dtype=np.int32 if n < 2 ** 31 else np.int64)
+        if n > 1:
+            src = np.flatnonzero(keys[1:] == keys[:-1] + 1)  # +z: the next key when it is adjacent
+            nbr[src, 2], nbr[src + 1, 5] = src + 1, src
+        for j, s in ((0, int(dims[1] * dims[2])), (1, int(dims[2]))):
+            q = keys + s
+            i = np.minimum(np.searchsorted(keys, q), n - 1)
+            src = np.flatnonzero(keys[i] == q)
+            nbr[src, j], nbr[i[src], j + 3] = i[src], src
 
     def neighbours(self, rows: np.ndarray) -> np.ndarray:
         """The occupied 6-neighbours of voxels ``rows`` (with repeats)."""
-        found = _member(self.keys, (self.keys[rows][:, None] + self._steps).ravel())
+        found = self.nbr[rows].ravel()
         return found[found >= 0]
 
 
@@ -291,7 +302,8 @@ def _normalised_blur(loc: np.ndarray, mask: np.ndarray, sigma: float, radius: in
     w = np.exp(-0.5 / (sigma * sigma) * x ** 2)  # scipy.ndimage's Gaussian weights
     w /= w.sum()
     blur = dict(sigma=sigma, truncate=truncate, p=p, b=b, radius=radius)
-    for t0, t1 in zip(cut[:-1], cut[1:]):
+
+    def batch(t0: int, t1: int) -> None:
         k = t1 - t0
         s, ps, v = slot[starts[t0]:starts[t1]] - t0, pos[starts[t0]:starts[t1]], inmask[starts[t0]:starts[t1]]
         tg_all = targets[tstarts[t0]:tstarts[t1]]
@@ -313,6 +325,13 @@ def _normalised_blur(loc: np.ndarray, mask: np.ndarray, sigma: float, radius: in
             tg = tg_all[tiles[own[tg_all] - t0]]
             num, den = _sums_at(gs, gp, gv, axes[2], k, p, own[tg] - t0, rem[tg] + radius, w)
             r[tg] = np.divide(num, den, out=np.zeros(len(tg)), where=den > 0)
+
+    # the batches are independent (disjoint tiles, disjoint voxels of r): spread over the product workers
+    def job(i0: int, i1: int) -> None:
+        for i in range(i0, i1):
+            batch(cut[i], cut[i + 1])
+
+    parallel_blocks(len(cut) - 1, 1, job)
     return r
 
 
