@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -206,6 +207,24 @@ class LatentMap:
                         raise self._err("features", f"row {int(np.argmax(bad))} contains NaN or Inf")
                     self._norms = out
         return self._norms
+
+    def release_pages(self) -> bool:
+        """Drop the pages of memory-mapped features from this process (``madvise(DONTNEED)``): they
+        stay in the page cache (shared with other readers) and come back on the next access as minor
+        faults, so a pass that is over (the norms) does not keep the whole matrix resident while the
+        next one (the fast path's coordinates, the post-processing) adds its own memory. Features
+        read into memory, and mappings not opened read-only, are left alone (False)."""
+        a = self.features
+        while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
+            a = getattr(a, "base", None)
+        # read-only maps only: DONTNEED on a copy-on-write mapping would throw away its private changes
+        if a is None or getattr(a, "mode", None) != "r" or not hasattr(mmap, "MADV_DONTNEED"):
+            return False
+        try:
+            a._mmap.madvise(mmap.MADV_DONTNEED)
+        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
+            return False
+        return True
 
     @property
     def n_zero_features(self) -> int:

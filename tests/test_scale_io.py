@@ -176,3 +176,26 @@ def test_lsm_info_imports_no_torch(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(r.stdout.splitlines()[0])["n_voxels"] == m.n
+
+
+def _rss_file() -> int:
+    for line in open("/proc/self/status"):
+        if line.startswith("RssFile:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("no RssFile in /proc/self/status")
+
+
+def test_release_pages_drops_the_mapped_features_and_keeps_their_values(tmp_path):
+    """`lsm query` drops the features' pages after the norms pass (LatentMap.release_pages): the
+    process no longer holds them, the next access reads the same values; an in-memory map is left alone."""
+    p, m0 = _big_features_map(tmp_path)
+    m = read_map(p, mmap=True)
+    norms = m.norms.copy()  # touches every feature page
+    held = _rss_file()
+    assert m.release_pages()
+    assert held - _rss_file() > 0.8 * m.features.nbytes, (held, _rss_file())
+    assert np.array_equal(np.asarray(m.features), m0.features)
+    from backend.products import row_norms
+
+    assert np.array_equal(row_norms(m.features), norms)
+    assert not read_map(p).release_pages()
