@@ -360,14 +360,19 @@ def read_once(path: Path) -> float:
     nbytes = read_header(path).feature_bytes
     words = np.memmap(path, dtype=np.float32, mode="r", offset=off, shape=(nbytes // 4,))
     step = 16 << 20
+    global READ_CPU
     best = float("inf")
     for _ in range(2):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for s in range(0, words.size, step):
             words[s:s + step].sum()
-        best = min(best, time.perf_counter() - t)
+        if time.perf_counter() - t < best:
+            best, READ_CPU = time.perf_counter() - t, time.process_time() - c
     del words
     return best
+
+
+READ_CPU = float("nan")  # CPU seconds of the best read
 
 
 def _env() -> dict:
@@ -375,14 +380,21 @@ def _env() -> dict:
 
 
 def run_cli(args: list[str], maps_dir: Path, *, timeout: float = 1800) -> tuple[float, int, str]:
-    """(wall seconds, peak RSS bytes, stdout) of `lsm ARGS` in a child process (GNU time's figures)."""
+    """(wall seconds, peak RSS bytes, stdout) of `lsm ARGS` in a child process (GNU time's figures);
+    :data:`LAST_CPU` holds its CPU seconds (user + system, with its waited-for children): on a
+    shared machine the wall time is mostly waiting for a core, the CPU time is the command's own."""
+    global LAST_CPU
     with tempfile.NamedTemporaryFile("r", suffix=".time") as tf:
-        cmd = ["/usr/bin/time", "-f", "%e %M", "-o", tf.name, sys.executable, "-m", "app.cli", *args]
+        cmd = ["/usr/bin/time", "-f", "%e %M %U %S", "-o", tf.name, sys.executable, "-m", "app.cli", *args]
         r = subprocess.run(cmd, cwd=maps_dir, env=_env(), capture_output=True, text=True, timeout=timeout)
         if r.returncode != 0:
             raise RuntimeError(f"lsm {' '.join(args)} failed ({r.returncode}): {r.stderr.strip()[-400:]}")
-        wall, kb = tf.read().split()[-2:]
+        wall, kb, user, system = tf.read().split()[-4:]
+    LAST_CPU = float(user) + float(system)
     return float(wall), int(kb) * 1024, r.stdout
+
+
+LAST_CPU = float("nan")
 
 
 def _pids(pid: int) -> list[int]:
@@ -443,7 +455,7 @@ class Sampler(threading.Thread):
 def measure_info(size: Size, path: Path, maps_dir: Path) -> list[dict]:
     run_cli(["info", str(path)], maps_dir)  # warm: the interpreter's files in the page cache
     wall, rss, _ = run_cli(["info", str(path)], maps_dir)
-    return [figure(f"{size.name} lsm info: time", wall, "s", 1.0),
+    return [figure(f"{size.name} lsm info: time", wall, "s", 1.0, ref=f"(CPU {LAST_CPU:.2f} s)"),
             figure(f"{size.name} lsm info: peak RSS", rss / 1e6, "MB", 300.0)]
 
 
@@ -452,18 +464,23 @@ def measure_query(size: Size, path: Path, maps_dir: Path, t_read: float) -> list
     for mode in MODES:
         wall, rss, _ = run_cli(["query", str(path), QUERY, "--mode", mode], maps_dir)
         out.append(figure(f"{size.name} lsm query {mode}: time", wall, "s", 1.5 * t_read,
-                          ref=f"= {wall / t_read:.1f}x the read"))
+                          ref=f"= {wall / t_read:.1f}x (CPU {LAST_CPU:.1f} s)"))
         out.append(figure(f"{size.name} lsm query {mode}: peak RSS", rss / GB, "GB", 1.2 * size.feature_bytes / GB,
                           ref=f"= {rss / size.feature_bytes:.2f}x features"))
     return out
 
 
 def _timed(fn, repeat: int = 2) -> tuple[float, object]:
+    """(best wall seconds of ``repeat`` calls, the last result); :data:`LAST_CPU` = the process's CPU
+    seconds (all threads) of that best call."""
+    global LAST_CPU
     best, res = float("inf"), None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = fn()
-        best = min(best, time.perf_counter() - t)
+        dt = time.perf_counter() - t
+        if dt < best:
+            best, LAST_CPU = dt, time.process_time() - c
     return best, res
 
 
@@ -485,7 +502,7 @@ def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
     for mode in MODES:
         dt, _ = _timed(lambda: run(m, QueryParams(QUERY, mode=mode), enc))
         out.append(figure(f"{size.name} query {mode} (in process)", dt, "s", 1.5 * t_read,
-                          ref=f"= {dt / t_read:.2f}x the read"))
+                          ref=f"= {dt / t_read:.2f}x (CPU {LAST_CPU:.2f} s)"))
     if fastpath is None:
         print("  fast path: not available (backend.query.fastpath is missing)")
         return out
@@ -495,11 +512,11 @@ def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
             p = QueryParams(QUERY, mode=mode, postprocess=PostProcess(where="none"))
             os.environ["LSM_FASTPATH"] = "1"
             dt, _ = _timed(lambda: run(m, p, enc))
-            st = fastpath.last_stats()
+            cpu, st = LAST_CPU, fastpath.last_stats()
             os.environ["LSM_FASTPATH"] = "0"
             full, _ = _timed(lambda: run(m, p, enc))
             out.append(figure(f"{size.name} fast path {mode} mask", dt, "s", 0.35 * t_read,
-                              ref=f"= {dt / t_read:.2f}x the read"))
+                              ref=f"= {dt / t_read:.2f}x (CPU {cpu:.2f} s)"))
             print(f"    recheck fraction {st.fraction:.4f} ({st.rechecked:,} of {st.rows:,} rows, rank {st.rank}, "
                   f"basis {st.basis}); full product {full:.2f} s = {full / t_read:.2f}x the read", flush=True)
             out[-1]["recheck_fraction"] = st.fraction
@@ -640,7 +657,8 @@ def run_all(maps_dir: Path | None, sizes: list[str], only: list[str], tmp_root: 
             timed = any(x in only for x in ("query", "fastpath", "serve"))
             t_read = read_once(path) if timed else float("nan")  # the reference of the times
             print(f"\n{name}: {size.n:,} x {size.dim} {size.dtype}, {size.feature_bytes / GB:.2f} GB of features; "
-                  f"one read from the page cache {t_read:.2f} s ({size.feature_bytes / t_read / GB:.2f} GB/s); {load()}",
+                  f"one read from the page cache {t_read:.2f} s ({size.feature_bytes / t_read / GB:.2f} GB/s; CPU {READ_CPU:.2f} s); "
+                  f"{load()}",
                   flush=True)
             for section in only:
                 try:
