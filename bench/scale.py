@@ -525,6 +525,7 @@ def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
             os.environ.pop("LSM_FASTPATH", None)
         else:
             os.environ["LSM_FASTPATH"] = saved
+        m.release_pages()  # this process need not hold a map it is done with (the next sections run children)
     return out
 
 
