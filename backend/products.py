@@ -256,6 +256,23 @@ def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarra
     return _native_dot(nat, sub, v, out)
 
 
+def dot_blocks(features: np.ndarray, v: np.ndarray, rows: int):
+    """``dot(features, v)`` as (start, stop, values of rows start:stop) blocks of ``rows`` rows, bit
+    for bit, so a caller that reduces each block (a mask, an argmax) never holds the whole (N, K)
+    product; None where :func:`dot` is not row-independent (:func:`row_independent`)."""
+    v = np.ascontiguousarray(v, dtype=np.float32)
+    nat = _native_kernel(features, v)
+    if nat is None:
+        return None
+    n = features.shape[0]
+
+    def blocks():
+        for s in range(0, n, rows):
+            e = min(n, s + rows)
+            yield s, e, _native_dot(nat, features[s:e], v, np.empty((e - s,) + v.shape[1:], np.float32))
+    return blocks()
+
+
 def parallel_blocks(n: int, rows: int, job) -> None:
     """``job(start, stop)`` over row blocks of ``rows`` rows, spread over the product workers (each
     runs torch single-threaded); for the chunked passes of backend/query/fastpath.py."""

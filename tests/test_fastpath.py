@@ -109,6 +109,30 @@ def test_full_rank_random_features(tmp_path, monkeypatch, dtype):
     assert max(s.fraction for s in stats) > 0.5  # nothing to gain here: most rows are recomputed, still exact
 
 
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_the_full_product_in_blocks_gives_the_same_masks(tmp_path, monkeypatch, dtype):
+    """Where the full product decides (pilot fallback, more than 12 % unsure rows, no basis yet) it
+    comes in blocks of FULL_ROWS rows (never an (N, K) matrix): blocks that do not divide N, and
+    the rows of each block picked from a sorted list, give the full product's masks bit for bit."""
+    monkeypatch.setattr(fastpath, "FULL_ROWS", 777)
+    rng = np.random.default_rng(5)
+    f = rng.standard_normal((N, D)).astype(dtype)  # full rank: the pilot sends every query to the full product
+    vec = rng.standard_normal((len(NAMES), D))
+    enc = _table(tmp_path, vec / np.linalg.norm(vec, axis=1, keepdims=True))
+    stats = _check_all(_map(f), enc, monkeypatch)
+    assert any("full product" in s.basis for s in stats)
+    low, vec2, lab = _low_rank(dtype, seed=6, noise=0.3)  # a mix: some masks rechecked through the blocks
+    m = _map(low, lab)
+    monkeypatch.setattr(fastpath, "RECHECK_FULL", 0.01)
+    _check_all(m, _table(tmp_path, vec2), monkeypatch)
+    b = fastpath.basis(m)
+    m._fastpath = None  # as while the basis is being made: the full product in blocks
+    monkeypatch.setattr(fastpath, "basis", lambda *a, **k: None)
+    t = vec2[NAMES.index("sofa")].astype(np.float32)
+    assert np.array_equal(fastpath.threshold_mask(m, t, lambda s: s >= 0.2), m.cosine(t) >= 0.2)
+    assert fastpath.last_stats().basis == "building, full product" and b is not None
+
+
 def test_duplicated_rows_and_exact_ties(tmp_path, monkeypatch):
     """'chair' and 'sofa' differ only in dimension 0 (+0.5 / -0.5, the same norm): on the 5 % of rows
     whose feature 0 is 0 their products are bit-identical, so argmax goes to the first (chair) and

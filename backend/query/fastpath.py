@@ -66,6 +66,7 @@ CHUNK_ROWS = 32768  # rows per block of the interval pass (a few MB of float32 p
 # Above this fraction of unsure rows, they are read from one full product rather than gathered.
 RECHECK_FULL = 0.12
 PILOT_ROWS = 4096  # rows of the pilot block that estimates the unsure fraction
+FULL_ROWS = 1 << 17  # rows per block where the full product decides (its (rows, K) values, never (N, K))
 SPOT_ROWS = 64  # rows of a cached basis checked against the map when it is loaded
 _U = 2.0 ** -24  # unit roundoff of float32
 
@@ -374,7 +375,7 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
     one = v.ndim == 1
     k = 1 if one else int(v.shape[1])
     if b is None:  # being made in the background: this time the full product
-        out[:] = exact(products.dot(m.features, v), slice(None))
+        _full(m, v, exact, out)
         _STATS.value = Stats(m.n, m.n, k, 0, "building, full product")
         return out
     y, mult = _query_side(b, v)
@@ -399,19 +400,40 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
     start = int(np.random.default_rng(SEED).integers(0, m.n - pilot + 1))
     job(start, start + pilot)
     if parts and len(parts[0]) > RECHECK_FULL * pilot:
-        out[:] = exact(products.dot(m.features, v), slice(None))
+        _full(m, v, exact, out)
         _STATS.value = Stats(m.n, m.n, k, b.rank, b.source + ", full product (pilot)")
         return out
     parts.clear()
     products.parallel_blocks(m.n, rows_per, job)
     rows = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
     if len(rows) > RECHECK_FULL * m.n:  # gathering that many scattered rows costs more than one pass
-        d = products.dot(m.features, v)
-        out[rows] = exact(d[rows], rows)
+        _full(m, v, exact, out, rows)
     elif len(rows):
         out[rows] = exact(products.dot_rows(m.features, v, rows), rows)
     _STATS.value = Stats(m.n, int(len(rows)), k, b.rank, b.source)
     return out
+
+
+def _full(m: LatentMap, v: np.ndarray, exact: Callable, out: np.ndarray, rows: np.ndarray | None = None) -> None:
+    """``out[rows] = exact(dot(features, v)[rows], rows)`` (every row when ``rows`` is None) from the
+    full product in blocks of :data:`FULL_ROWS` rows (the same values, bit for bit: the product is
+    row-independent wherever the fast path applies), so no (N, K) matrix is held: 410 MB for
+    segmentation's 41 candidates on 2.5M voxels."""
+    blocks = products.dot_blocks(m.features, v, FULL_ROWS)
+    if blocks is None:  # not row-independent (never where applies() holds): one product
+        d = products.dot(m.features, v)
+        if rows is None:
+            out[:] = exact(d, slice(None))
+        else:
+            out[rows] = exact(d[rows], rows)
+        return
+    for s, e, d in blocks:
+        if rows is None:
+            out[s:e] = exact(d, slice(s, e))
+        else:
+            r = rows[np.searchsorted(rows, s):np.searchsorted(rows, e)]
+            if len(r):
+                out[r] = exact(d[r - s], r)
 
 
 def _tensor(a: np.ndarray) -> torch.Tensor:
