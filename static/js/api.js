@@ -78,7 +78,7 @@ export async function viewerOrigin(search = location.search, loc = location) {
   const origin = `${loc.protocol}//${twin}${loc.port ? ":" + loc.port : ""}`;
   const ok = await new Promise((resolve) => {
     const img = new Image();
-    const t = setTimeout(() => resolve(false), 2000);
+    const t = setTimeout(() => resolve(false), 5000);  // a loaded machine answers late; the fallback is slow only when it fails
     img.onload = () => { clearTimeout(t); resolve(true); };
     img.onerror = () => { clearTimeout(t); resolve(false); };
     img.src = `${origin}/static/probe.svg?${Date.now()}`;

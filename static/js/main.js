@@ -1,18 +1,17 @@
 /* LSM Inspector page: start-up and the wiring between the panels (ES modules, no build step, no CDN).
 
-Start-up: the 3D view starts loading first (viser's page, its websocket and the map's points take
-the longest; the viewer's connection makes the tab's session and shows its default map, and a link's
-camera is its initial camera); meanwhile the schema, label set, maps and status from the server; the
+Start-up: the 3D view has started loading already (boot.js, the page's first script: viser's page,
+its websocket and the map's points take the longest); meanwhile the schema, label set, maps and status from the server; the
 widgets built from the schema at their defaults; then the state in the link (if any) applied to this
 tab's fresh session: maps, camera, colouring, height cut, the query, and the presenter to follow.
 */
 
 import { api, openEvents, SID } from "./api.js";
-import { UI, linkCamera, on, parseLink, resetToDefaults, updateHash, linkString } from "./store.js";
+import { UI, on, parseLink, resetToDefaults, updateHash, linkString } from "./store.js";
 import { buildForm, runQuery, showValues } from "./query.js";
 import { renderResult } from "./metrics.js";
 import { buildColourBar, renderLegend, setColour } from "./legend.js";
-import { bindView, buildCutModes, fillPickers, loadViewer, setCut, setView, showPickers, showStatus } from "./view.js";
+import { bindView, buildCutModes, fillPickers, setCut, setView, showPickers, showStatus } from "./view.js";
 import { bindPlotTools, loadPanels, loadPanelsSoon } from "./plots.js";
 import { loadClasses, markCurrent } from "./classes.js";
 import { refreshEval } from "./distinctness.js";
@@ -49,7 +48,6 @@ function listen() {
 
 // ------------------------------------------------------------------------------------------ start-up
 async function init() {
-  loadViewer(linkCamera(location.hash));  // first: before the page's own start-up requests
   let schema = null, schemaError = null;
   try {
     const [labels, maps, status, sch, sess] = await Promise.all([
