@@ -61,7 +61,8 @@ PAGE_HOOKS = """(() => {
   window.__lsmLoaf = [];  // long animation frames: tasks and the rendering after them (a WebGL frame's commit)
   try {
     new PerformanceObserver((l) => { for (const e of l.getEntries())
-      window.__lsmLoaf.push([performance.timeOrigin + e.startTime, e.duration, e.renderStart ? e.startTime + e.duration - e.renderStart : 0]); })
+      window.__lsmLoaf.push([performance.timeOrigin + e.startTime, e.duration,
+                             e.renderStart ? e.startTime + e.duration - e.renderStart : 0]); })
       .observe({ type: "long-animation-frame", buffered: true });
   } catch (e) { /* no LoAF timing */ }
   window.__lsmSelLine = [];
@@ -117,7 +118,8 @@ class Tab:
             time.sleep(0.1)
         # start-up: the page's ready, the viewer's navigation start and its first points (ms from navigation)
         nav = self.pg.evaluate("performance.timeOrigin")
-        self.startup = {"ready_ms": self.pg.evaluate("window.__lsmReadyAt ? window.__lsmReadyAt - performance.timeOrigin : null")}
+        self.startup = {"ready_ms": self.pg.evaluate(
+            "window.__lsmReadyAt ? window.__lsmReadyAt - performance.timeOrigin : null")}
         t0 = time.time()
         while True:
             fr = self.viewer_frame()
@@ -275,7 +277,8 @@ def summary(out: dict) -> None:
         lf = [r["loaf_ms"] for r in rows]
         loads = [r["load"] for r in rows]
         print(f"  {what:10s} median {statistics.median(ms):6.0f}  max {max(ms):6.0f}  (n={len(ms)})  long tasks "
-              f"{statistics.median(lt):5.0f}  LoAF {statistics.median(lf):5.0f}  paths {sorted({r['path'] for r in rows})}  load {min(loads):.1f}-"
+              f"{statistics.median(lt):5.0f}  LoAF {statistics.median(lf):5.0f}  paths "
+              f"{sorted({r['path'] for r in rows})}  load {min(loads):.1f}-"
               f"{max(loads):.1f}")
         for k in ("line", "overlay", "answer"):
             vs = [r[k] for r in rows if r.get(k) is not None]
@@ -328,22 +331,21 @@ def main() -> int:
                           f"{tab.startup['viewer_nav_ms']:.0f} ms, its first points at "
                           f"{tab.startup['viewer_points_ms']:.0f} ms  load {load1():.2f}", flush=True)
                     if i == 0:
-                        n_vox = httpx.get(dash.url + "api/session", headers={"X-LSM-Session": tab.sid},
-                                          timeout=60).json()
-                        out["session"] = {k: n_vox.get(k) for k in ("main_id", "viewer_clients")}
+                        sess = tab.session()
+                        out["session"] = {k: sess.get(k) for k in ("main_id", "viewer_clients")}
                     time.sleep(1.0)
                     s = show(tab)
                     record(out, "first draw", s["t0"], s["upd"], tab)
                 assert in_view(tab, "#viewer") > 0.5 and in_view(tab, "#proj-plot") >= 0.5, \
                     "the 3D view and the projector must both be on screen"
                 time.sleep(1.0)
-                t0, upd, ans = query(tab, "sofa", panel=False)  # a result to colour by
+                query(tab, "sofa", panel=False)  # a result to colour by
                 time.sleep(1.0)
                 if "colour" in only:
                     for i in range(args.repeat):
                         for by in ("score", "match", "gt"):
                             t0, upd = colour(tab, by)
-                            record(out, f"colour", t0, upd, tab, to=by)
+                            record(out, "colour", t0, upd, tab, to=by)
                             time.sleep(0.7)
                 if "query" in only:
                     t0, upd = colour(tab, "score")
