@@ -145,7 +145,7 @@ class SimParams:
         "whole-object confusion: each object's embedding is mixed with that of the most similar caption of "
         "another category (an armchair partly taken for a sofa) with a share drawn uniformly in "
         "[0, confusion] per object; a 2D segmenter sees an object in isolation from a few views and confuses "
-        "look-alikes, a 3D network sees its shape", _pm(0.3, 0.1), "method")
+        "look-alikes, a 3D network sees its shape", _pm(0.3, 0.17), "method")
     name_weight: dict[str, float] = _doc(
         "share of an object's embedding that is the embedding of its category name in a closed training "
         "vocabulary (the style group: \"coffee table\", \"wardrobe\", \"tiled floor\") instead of its caption: "
