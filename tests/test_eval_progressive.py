@@ -44,6 +44,20 @@ def _tables(doc: dict) -> dict:
     return {k: v for k, v in doc.items() if k not in ("timings", "versions")}
 
 
+def _rounded(x, digits: int = 7):
+    """``x`` with every float rounded to ``digits`` significant digits. A mean AP depends on the order
+    of near-tied scores, and float32 products taken along different kernels (native or torch) move
+    it by ~1e-9 relative (seen once under load 15 between the worker and the CLI); counts, labels and
+    every other figure must still agree to 7 digits."""
+    if isinstance(x, float):
+        return float(f"{x:.{digits - 1}e}") if np.isfinite(x) else repr(x)
+    if isinstance(x, dict):
+        return {k: _rounded(v, digits) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_rounded(v, digits) for v in x]
+    return x
+
+
 def test_partial_tables_come_first_and_end_equal_to_a_plain_run(samples):
     events: list = []
     res = evaluate(_maps(samples), jobs=2, progress=lambda f, msg: events.append(("progress", f, msg)),
@@ -138,7 +152,7 @@ def test_worker_streams_partial_tables_and_writes_what_lsm_eval_writes(samples, 
                  "--resolutions", "0.2,0.4", "--quiet", "--no-figures"]) == 0
     worker = json.loads((tmp_path / "worker" / "summary.json").read_text())
     cli = json.loads((tmp_path / "cli" / "summary.json").read_text())
-    assert _tables(worker) == _tables(cli)
+    assert _rounded(_tables(worker)) == _rounded(_tables(cli))
     assert docs[-1]["intra"] == cli["intra"] and docs[-1]["inter_summary"] == cli["inter_summary"]
     assert docs[-1]["inter_pairs"] == cli["inter_pairs"]
 
