@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -136,29 +137,34 @@ def test_a_worker_killed_mid_run_is_retried_and_the_tables_are_complete_and_equa
     killed: list[str] = []
     fractions: list[float] = []
     partials: list[dict] = []
+    stop = threading.Event()
 
-    def kill_one(prefix: str) -> None:
-        t = time.monotonic()
-        while time.monotonic() - t < 5:
-            procs = _our_workers(prefix)
-            if procs:
-                procs[0].send_signal(signal.SIGKILL)
-                killed.append(prefix)
-                return
+    def killer() -> None:  # SIGKILL the first worker seen running a sets task, and the first running a W2 block
+        todo = ["ray::lsm-sets", "ray::lsm-w2"]
+        while todo and not stop.is_set():
+            for prefix in list(todo):
+                procs = _our_workers(prefix)
+                if procs:
+                    procs[0].send_signal(signal.SIGKILL)
+                    killed.append(prefix)
+                    todo.remove(prefix)
             time.sleep(0.02)
 
     def progress(f: float, msg: str):
         fractions.append(f)
-        if "W2 pairs" in msg and "ray::lsm-w2" not in killed:
-            kill_one("ray::lsm-w2")
-        elif "ray::lsm-sets" not in killed and len(fractions) > 1:
-            kill_one("ray::lsm-sets")
         return True
 
+    watcher = threading.Thread(target=killer, daemon=True)
+    watcher.start()
     ex = RayExecutor(partial_seconds=0.0, max_retries=3)
-    res = evaluate(maps, modes=["segmentation", "threshold"], resolutions=[0.2, 0.4], executor=ex, progress=progress,
-                   partial=partials.append)
-    assert "ray::lsm-w2" in killed  # a W2 block's worker was killed while it ran, and retried
+    try:
+        res = evaluate(maps, modes=["segmentation", "threshold"], resolutions=[0.2, 0.4], executor=ex,
+                       progress=progress, partial=partials.append)
+    finally:
+        stop.set()
+        watcher.join()
+    # a sets task's worker and a W2 block's worker were killed while they ran, and their tasks retried
+    assert "ray::lsm-sets" in killed and "ray::lsm-w2" in killed
     out = tmp_path / "res"
     write_results(res, out)
     local = tmp_path / "local"
@@ -174,6 +180,24 @@ def test_a_worker_killed_mid_run_is_retried_and_the_tables_are_complete_and_equa
     sizes = [len(p["inter_pairs"]["w2"]) for p in w2]
     assert sizes == sorted(sizes) and 0 < sizes[0] < sizes[-1] == len(res.inter_pairs["w2"])
     assert sum(ex.nodes.values()) > len(maps)  # the pairs ran as several blocks
+
+
+def test_a_cancelled_run_stops_its_tasks(ray_local, samples):
+    from backend.errors import Cancelled
+
+    maps = [read_map(probe(p), mmap=True) for p in find_maps([samples])]
+    calls = []
+
+    def progress(f: float, msg: str):
+        calls.append(msg)
+        return len(calls) < 3  # cancel while the sets tasks run (2 CPUs, 4 maps)
+
+    with pytest.raises(Cancelled):
+        evaluate(maps, modes=["segmentation"], resolutions=[0.2], executor="ray", progress=progress)
+    t = time.monotonic()
+    while _our_workers("ray::lsm-") and time.monotonic() - t < 20:
+        time.sleep(0.1)
+    assert not _our_workers("ray::lsm-")  # no task of the run is left running
 
 
 def test_a_map_a_worker_cannot_open_is_reported(ray_local, samples, tmp_path):

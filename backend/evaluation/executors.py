@@ -11,7 +11,6 @@ Ray is imported only by :class:`RayExecutor`; nothing here imports it otherwise.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -25,12 +24,11 @@ from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
 from ..metrics import subsample_labels
 from ..metrics.distinctness import CHUNK, _check_mean_term, _nuclear
-from ..progress import Progress, scaled, tick
+from ..progress import Progress, tick
 from ..threads import torch_threads
 from .distinctness import GroupSet, InterMap, LabelFit, LabelSets, _Tables, _group_tables, inter_map, pair_work
 from .options import EvalOptions, Query
-from .run import _each_map, _encoders, _queries_of, _sets_of, release_pages
-from .resolution import Sweep
+from .run import BIG_MAP_BYTES, _each_map, _encoders, _queries_of, _sets_of, release_pages
 
 EXECUTORS = ("local", "ray")
 
@@ -180,6 +178,11 @@ def task_block(mean_term: str, n_rows: int, *sets):
     return W, ray.get_runtime_context().get_node_id()
 
 
+def task_warm() -> int:
+    """Ray task: nothing but this module's imports (torch, the metrics); a started worker process."""
+    return os.getpid()
+
+
 @dataclass
 class Block:
     """A block of W2 pairs of one group: sorted-order row sets ``i0:i1`` (of one map group) against
@@ -313,6 +316,7 @@ class RayExecutor:
         self._sets = ray.remote(**opts)(task_sets)
         self._queries = ray.remote(**opts)(task_queries)
         self._block = ray.remote(**opts)(task_block)
+        self._warm = ray.remote(**opts)(task_warm)
         self.nodes: dict[str, int] = {}  # W2 blocks per node id, for the record
 
     def block_work(self, total: float) -> float:
@@ -321,6 +325,12 @@ class RayExecutor:
         work at :data:`FLOPS`: big enough that a task's overhead (milliseconds) does not count."""
         share = total / (4 * self.cpus())
         return min(self.block_seconds * self.FLOPS, max(0.1 * self.FLOPS, share))
+
+    def warm_up(self) -> int:
+        """Start a worker per CPU with this module imported (bench/ray_eval.py times it apart from
+        the work: a run pays it once, in its first stage). Returns the number of worker processes."""
+        n = self.cpus()
+        return len(set(self.ray.get([self._warm.remote() for _ in range(2 * n)])))
 
     def cpus(self) -> int:
         return max(1, int(self.ray.cluster_resources().get("CPU", 1)))
@@ -339,7 +349,9 @@ class RayExecutor:
         pending = list(refs)
         try:
             while pending:
-                ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+                # every task finished in the next 0.2 s at once: one wait per batch, not per task
+                # (a wait scans its whole list), and the bar and the tables keep up
+                ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.2)
                 for r in ready:
                     try:
                         value = ray.get(r)
@@ -402,6 +414,7 @@ class RayExecutor:
         target = self.block_work(total)
         gp: list[_GroupPairs | None] = []
         refs = {}
+        todo: list[tuple[Block, str]] = []
         for gi, ((method, enc_id), ks) in enumerate(groups.items()):
             group = members[(method, enc_id)]
             if len(ks) < 2 or not group:
@@ -409,12 +422,16 @@ class RayExecutor:
                 continue
             p = _GroupPairs([s.fit.fit for s in group], [s.map_index for s in group], maps[ks[0]].dim, target, gi)
             gp.append(p)
-            for blk in p.blocks:
-                args = [p.refs[i].ref for i in range(blk.i0, blk.i1)] + [p.refs[j].ref for j in range(blk.a, blk.b)]
-                r = self._block.options(name=f"lsm-w2:{method}").remote(opts.w2_mean_term, blk.i1 - blk.i0, *args)
-                refs[r] = blk
+            todo.extend((blk, method) for blk in p.blocks)
+        for blk, method in sorted(todo, key=lambda t: -t[0].work):  # biggest first balances the workers
+            p = gp[blk.group]
+            args = [p.refs[i].ref for i in range(blk.i0, blk.i1)] + [p.refs[j].ref for j in range(blk.a, blk.b)]
+            r = self._block.options(name=f"lsm-w2:{method}").remote(opts.w2_mean_term, blk.i1 - blk.i0, *args)
+            refs[r] = blk
         keys = list(groups)
         done_work = [0.0]
+        all_work = sum(b.work for b in refs.values()) or 1.0
+        n_done = [0]
         last = [time.monotonic()]
 
         def tables(upto_all: bool, skipped: list[str]) -> InterMap:
@@ -437,8 +454,8 @@ class RayExecutor:
             gp[blk.group].put(blk, W)
             self.nodes[node] = self.nodes.get(node, 0) + 1
             done_work[0] += blk.work
-            tick(progress, done_work[0] / sum(b.work for b in refs.values()) if refs else 1.0,
-                 f"W2 pairs: block {sum(self.nodes.values())}/{len(refs)}")
+            n_done[0] += 1
+            tick(progress, done_work[0] / all_work, f"W2 pairs: block {n_done[0]}/{len(refs)}")
             now = time.monotonic()
             if partial is not None and now - last[0] >= self.partial_seconds and done_work[0] < total:
                 last[0] = now
@@ -452,9 +469,15 @@ class RayExecutor:
     def queries(self, maps, names, qs, encoder, encs, opts, force, plan, built, q_jobs) -> list:
         out: list = [None] * len(maps)
         refs = {}
+        node_memory = max([n.get("Resources", {}).get("memory", 0) for n in self.ray.nodes() if n.get("Alive")] or [0])
         for k, m in enumerate(maps):
             b = {c: (str(mb.path), nm) for c, (mb, nm) in (built[k] or {}).items()}
-            r = self._queries.options(name=f"lsm-queries:{names[k]}").remote(
+            # a query pass keeps its maps' feature pages resident (run.py: BIG_MAP_BYTES): Ray is told
+            # so, and runs no more big maps at once on a node than its memory holds (never more than
+            # the biggest node has, or the task could not be placed at all)
+            feat = m.features.nbytes + sum(mb.features.nbytes for mb, _ in (built[k] or {}).values())
+            kw = {"memory": int(min(feat, node_memory))} if feat > BIG_MAP_BYTES and node_memory else {}
+            r = self._queries.options(name=f"lsm-queries:{names[k]}", **kw).remote(
                 str(m.path), m.n, m.dim, names[k], qs, encoder, opts, force, b)
             refs[r] = k
 
@@ -476,7 +499,7 @@ def ray_all_pairs(executor: RayExecutor, set_refs: Sequence[SetRef], groups: Seq
     target = executor.block_work(pair_work([s.rank for s in set_refs], groups, dim))
     p = _GroupPairs(set_refs, groups, dim, target, 0)
     refs = {}
-    for blk in p.blocks:
+    for blk in sorted(p.blocks, key=lambda b: -b.work):
         args = [p.refs[i].ref for i in range(blk.i0, blk.i1)] + [p.refs[j].ref for j in range(blk.a, blk.b)]
         refs[executor._block.remote(mean_term, blk.i1 - blk.i0, *args)] = blk
     done_work = [0.0]
