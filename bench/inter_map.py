@@ -115,22 +115,33 @@ def machine_floor(ranks: np.ndarray, I: np.ndarray, J: np.ndarray, D: int) -> tu
     return flops / rate + eig, rate, eig
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def problem_args(ap: argparse.ArgumentParser) -> None:
+    """The options that describe the benchmark's sets (shared with bench/ray_eval.py)."""
     ap.add_argument("--maps", type=int, default=10)
     ap.add_argument("--labels", type=int, default=40)
     ap.add_argument("--dim", type=int, default=512)
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--sample", type=int, default=6, help="pairs evaluated naively (half full-rank)")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+
+
+def make_problem(args) -> tuple[np.random.Generator, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rng, set sizes, map of each set, label of each set, label means) of ``--maps`` x ``--labels`` sets."""
     rng = np.random.default_rng(args.seed)
-    D = args.dim
     n_sets = args.maps * args.labels
     sizes = make_sizes(rng, n_sets)
     groups = np.repeat(np.arange(args.maps), args.labels)
     labels = np.tile(np.arange(args.labels), args.maps)
-    label_means = rng.normal(size=(args.labels, D))
+    return rng, sizes, groups, labels, rng.normal(size=(args.labels, args.dim))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    problem_args(ap)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--sample", type=int, default=6, help="pairs evaluated naively (half full-rank)")
+    args = ap.parse_args()
+    rng, sizes, groups, labels, label_means = make_problem(args)
+    D = args.dim
+    n_sets = args.maps * args.labels
     n_pairs = n_sets * (n_sets - 1) // 2 - args.maps * args.labels * (args.labels - 1) // 2
     print(f"{args.maps} maps x {args.labels} labels, D = {D}: {n_sets} sets, sizes median {np.median(sizes):.0f}, "
           f"max {sizes.max()}, {np.sum(sizes > D)} sets with n > D; {n_pairs:,} cross-map pairs; jobs = {args.jobs}")

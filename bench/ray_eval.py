@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from inter_map import make_set, make_sizes  # noqa: E402
+from inter_map import make_problem, make_set, problem_args  # noqa: E402
 
 from backend.metrics import all_pairs_w2, fit_gaussian  # noqa: E402
 from backend.threads import torch_threads  # noqa: E402
@@ -57,22 +57,15 @@ def cpu_seconds() -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--maps", type=int, default=10)
-    ap.add_argument("--labels", type=int, default=40)
-    ap.add_argument("--dim", type=int, default=512)
+    problem_args(ap)
     ap.add_argument("--jobs", type=int, default=2, help="local threads, and the CPUs of a Ray started here")
     ap.add_argument("--address", default=None, help="a running Ray cluster (default: start one here)")
     ap.add_argument("--object-store-mb", type=int, default=1500)
     ap.add_argument("--skip-local", action="store_true", help="only the Ray run (a cluster run)")
-    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    rng = np.random.default_rng(args.seed)
+    _, sizes, groups, labels, label_means = make_problem(args)
     D = args.dim
     n_sets = args.maps * args.labels
-    sizes = make_sizes(rng, n_sets)
-    groups = np.repeat(np.arange(args.maps), args.labels)
-    labels = np.tile(np.arange(args.labels), args.maps)
-    label_means = rng.normal(size=(args.labels, D))
     t = time.perf_counter()
     with torch_threads(1):
         fits = [fit_gaussian(make_set(args.seed, k, labels[k], sizes[k], D, label_means)) for k in range(n_sets)]

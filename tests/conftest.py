@@ -32,6 +32,17 @@ def minilm():
     return get_encoder("minilm")
 
 
+@pytest.fixture(scope="session")
+def samples(tmp_path_factory):
+    """Two small SIMULATED houses, both simulated methods, at 0.2 m (the sample generator): two maps per
+    method, so there are W2 pairs. Made once per run; tests read it and write elsewhere."""
+    from backend.samples import generate_samples
+
+    out = tmp_path_factory.mktemp("samples")
+    generate_samples(out, houses=2, cell_size=0.2, seed=0)
+    return out
+
+
 def labelled_map(encoder, labels=("sofa", "toilet", "wall"), *, n=600, shape=(12, 12, 8), noise=0.05,
                  seed=0, dtype=np.float16, scale=14.3) -> LatentMap:
     """A map whose voxel features are real text embeddings of their GT label name plus noise."""

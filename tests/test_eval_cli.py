@@ -32,16 +32,6 @@ MODES = EvalOptions().modes  # the default modes of a run
 
 
 @pytest.fixture(scope="module")
-def samples(tmp_path_factory) -> Path:
-    """Two small SIMULATED houses, both simulated methods, at 0.2 m (the sample generator)."""
-    from backend.samples import generate_samples
-
-    out = tmp_path_factory.mktemp("samples")
-    generate_samples(out, houses=2, cell_size=0.2, seed=0)
-    return out
-
-
-@pytest.fixture(scope="module")
 def run(samples, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("eval") / "results"
     q = out.parent / "queries.txt"

@@ -25,16 +25,6 @@ REPO = Path(__file__).resolve().parents[1]
 OPTIONS = {"modes": ("segmentation",), "resolutions": (0.2, 0.4)}
 
 
-@pytest.fixture(scope="module")
-def samples(tmp_path_factory) -> Path:
-    """Two small SIMULATED houses, both simulated methods, at 0.2 m: two maps per method (W2 pairs)."""
-    from backend.samples import generate_samples
-
-    out = tmp_path_factory.mktemp("samples")
-    generate_samples(out, houses=2, cell_size=0.2, seed=0)
-    return out
-
-
 def _maps(folder: Path):
     return [read_map(p, mmap=True) for p in find_maps([folder])]
 

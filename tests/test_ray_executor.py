@@ -43,15 +43,6 @@ def ray_local():
 
 
 @pytest.fixture(scope="module")
-def samples(tmp_path_factory) -> Path:
-    from backend.samples import generate_samples
-
-    out = tmp_path_factory.mktemp("samples")
-    generate_samples(out, houses=2, cell_size=0.2, seed=0)
-    return out
-
-
-@pytest.fixture(scope="module")
 def local_out(samples, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("local") / "res"
     assert main(["eval", str(samples), "--out", str(out), "--jobs", "2", *ARGS]) == 0

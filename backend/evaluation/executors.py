@@ -23,7 +23,7 @@ from ..errors import Cancelled, LSMError
 from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
 from ..metrics import subsample_labels
-from ..metrics.distinctness import CHUNK, _check_mean_term, _nuclear
+from ..metrics.distinctness import CHUNK, _check_mean_term, _nuclear, assemble_pairs
 from ..progress import Progress, tick
 from ..threads import torch_threads
 from .distinctness import GroupSet, InterMap, LabelFit, LabelSets, _Tables, _group_tables, inter_map, pair_work
@@ -233,19 +233,6 @@ def plan_blocks(ranks: np.ndarray, g: np.ndarray, dim: int, target: float, group
                     i0, acc = i + 1, 0.0
         start = end
     return blocks
-
-
-def assemble_pairs(results: Sequence[np.ndarray], perm: np.ndarray, first: np.ndarray, sets: Sequence[int]):
-    """(I, J, W) of the pairs of sorted-order ``sets`` (``results[i]``: W2 of set i against its
-    partners ``first[i]:n``), in the order of :func:`backend.metrics.all_pairs_w2`'s result."""
-    n = len(perm)
-    sets = sorted(sets)
-    I = np.concatenate([np.full(n - first[i], perm[i], np.int64) for i in sets] or [np.zeros(0, np.int64)])
-    J = np.concatenate([perm[first[i]:].astype(np.int64) for i in sets] or [np.zeros(0, np.int64)])
-    W = np.concatenate([results[i] for i in sets] or [np.zeros(0)])
-    lo, hi = np.minimum(I, J), np.maximum(I, J)
-    o = np.lexsort((hi, lo))
-    return lo[o], hi[o], W[o]
 
 
 class _GroupPairs:

@@ -336,6 +336,21 @@ def w2_samples(X1, X2, *, mean_term: str = "squared") -> float:
     return w2_fitted(fit_gaussian(X1), fit_gaussian(X2), mean_term=mean_term)
 
 
+def assemble_pairs(results: Sequence[np.ndarray], perm: np.ndarray, first: np.ndarray,
+                   sets: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(I, J, W) of the pairs of sorted-order ``sets`` (``results[i]``: W2 of set ``perm[i]`` against
+    its partners ``perm[first[i]:]``), I < J, in the order of :func:`all_pairs_w2`'s result (also the
+    Ray executor's, which computes ``results`` in block tasks)."""
+    n = len(perm)
+    sets = sorted(sets)
+    I = np.concatenate([np.full(n - first[i], perm[i], np.int64) for i in sets] or [np.zeros(0, np.int64)])
+    J = np.concatenate([perm[first[i]:].astype(np.int64) for i in sets] or [np.zeros(0, np.int64)])
+    W = np.concatenate([results[i] for i in sets] or [np.zeros(0)])
+    lo, hi = np.minimum(I, J), np.maximum(I, J)
+    o = np.lexsort((hi, lo))
+    return lo[o], hi[o], W[o]
+
+
 def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: str = "squared", jobs: int = 1,
                  progress: Progress = None, partial=None,
                  partial_seconds: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -431,13 +446,7 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
 
     def assemble(sets: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The pairs of ``sets`` (sorted-order indices) in the order of the final result."""
-        sets = sorted(sets)
-        I = np.concatenate([np.full(n - first[i], perm[i], np.int64) for i in sets] or [np.zeros(0, np.int64)])
-        J = np.concatenate([perm[first[i]:].astype(np.int64) for i in sets] or [np.zeros(0, np.int64)])
-        W = np.concatenate([results[i] for i in sets] or [np.zeros(0)])
-        lo, hi = np.minimum(I, J), np.maximum(I, J)
-        o = np.lexsort((hi, lo))
-        return lo[o], hi[o], W[o]
+        return assemble_pairs(results, perm, first, sets)
 
     order = [int(i) for i in np.argsort(-work, kind="stable")]  # biggest first balances the threads
     jobs = max(1, int(jobs))
