@@ -34,20 +34,6 @@ def _tables(doc: dict) -> dict:
     return {k: v for k, v in doc.items() if k not in ("timings", "versions")}
 
 
-def _rounded(x, digits: int = 7):
-    """``x`` with every float rounded to ``digits`` significant digits. A mean AP depends on the order
-    of near-tied scores, and float32 products taken along different kernels (native or torch) move
-    it by ~1e-9 relative (seen once under load 15 between the worker and the CLI); counts, labels and
-    every other figure must still agree to 7 digits."""
-    if isinstance(x, float):
-        return float(f"{x:.{digits - 1}e}") if np.isfinite(x) else repr(x)
-    if isinstance(x, dict):
-        return {k: _rounded(v, digits) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_rounded(v, digits) for v in x]
-    return x
-
-
 def test_partial_tables_come_first_and_end_equal_to_a_plain_run(samples):
     events: list = []
     res = evaluate(_maps(samples), jobs=2, progress=lambda f, msg: events.append(("progress", f, msg)),
@@ -111,9 +97,13 @@ def test_plan_only_moves_forward_and_estimates_the_time_left():
     assert _with_eta("W2", 0.01, 60.0) == "W2"  # too early to tell
 
 
+def _env() -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1",
+            "PYTHONPATH": str(REPO)}
+
+
 def _worker(maps, out: Path, pdir: Path) -> list[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1",
-           "PYTHONPATH": str(REPO)}
+    env = _env()
     cmd = [sys.executable, "-m", "app.services.evalworker", "--out", str(out), "--partial", str(pdir),
            "--options", json.dumps({"preset": "paper", **OPTIONS}, default=list), "--nice", "0"]
     p = subprocess.run(cmd + [str(m) for m in maps], capture_output=True, text=True, env=env, cwd=str(REPO),
@@ -123,8 +113,6 @@ def _worker(maps, out: Path, pdir: Path) -> list[str]:
 
 
 def test_worker_streams_partial_tables_and_writes_what_lsm_eval_writes(samples, tmp_path):
-    from app.cli import main
-
     pdir = tmp_path / "partial"
     pdir.mkdir()
     lines = _worker(find_maps([samples]), tmp_path / "worker", pdir)
@@ -138,11 +126,17 @@ def test_worker_streams_partial_tables_and_writes_what_lsm_eval_writes(samples, 
     docs = [json.loads(Path(lines[i].split(" ", 1)[1]).read_text()) for i in part]
     assert docs[0]["stage"] == "sets" and "inter_pairs" not in docs[0] and docs[-1]["final"]
     assert Path(lines[part[0]].split(" ", 1)[1]).parent == pdir
-    assert main(["eval", str(samples), "--out", str(tmp_path / "cli"), "--modes", "segmentation",
-                 "--resolutions", "0.2,0.4", "--quiet", "--no-figures"]) == 0
+    # lsm eval in a fresh process under the worker's settings: in this process earlier tests have run the
+    # encoder under other torch thread counts, and text embeddings (so near-tied scores, so a mean AP) can
+    # differ in their last bits with the thread count (seen: a mean AP 5e-9 apart when run in-process)
+    args = ["eval", str(samples), "--out", str(tmp_path / "cli"), "--modes", "segmentation",
+            "--resolutions", "0.2,0.4", "--quiet", "--no-figures"]
+    p = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, env=_env(),
+                       cwd=str(REPO), timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
     worker = json.loads((tmp_path / "worker" / "summary.json").read_text())
     cli = json.loads((tmp_path / "cli" / "summary.json").read_text())
-    assert _rounded(_tables(worker)) == _rounded(_tables(cli))
+    assert _tables(worker) == _tables(cli)  # bit for bit
     assert docs[-1]["intra"] == cli["intra"] and docs[-1]["inter_summary"] == cli["inter_summary"]
     assert docs[-1]["inter_pairs"] == cli["inter_pairs"]
 
