@@ -44,8 +44,14 @@ def ray_local():
 
 @pytest.fixture(scope="module")
 def local_out(samples, tmp_path_factory) -> Path:
+    """The local executor's files, from a fresh process as Ray's workers are: in this process earlier
+    tests embedded the same texts in other batches, and a cached text embedding differs in its last bits
+    with its batch (AP and thresholds then move by ~1e-7 relative; counts do not)."""
     out = tmp_path_factory.mktemp("local") / "res"
-    assert main(["eval", str(samples), "--out", str(out), "--jobs", "2", *ARGS]) == 0
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
+    p = subprocess.run([sys.executable, "-m", "app.cli", "eval", str(samples), "--out", str(out), "--jobs", "2",
+                        *ARGS], capture_output=True, text=True, env=env, cwd=str(ROOT), timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
     return out
 
 
