@@ -28,7 +28,7 @@ from ..progress import Progress, tick
 from ..threads import torch_threads
 from .distinctness import GroupSet, InterMap, LabelFit, LabelSets, _Tables, _group_tables, inter_map, pair_work
 from .options import EvalOptions, Query
-from .run import BIG_MAP_BYTES, _each_map, _encoders, _queries_of, _sets_of, release_pages
+from .stages import BIG_MAP_BYTES, _each_map, _encoders, _queries_of, _sets_of, release_pages
 
 EXECUTORS = ("local", "ray")
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import mmap
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -12,26 +11,25 @@ from typing import Sequence
 
 import numpy as np
 
-from ..encoders import check_compatible, resolve_encoder
 from ..errors import LSMError
 from ..labels import UNLABELED, VOID, LabelSet
 from ..latent_map import LatentMap
 from ..metrics import sample_size
-from ..progress import Progress, scaled, tick
+from ..progress import Progress, tick
 from ..resolution import map_bits
-from ..threads import single_thread_worker, torch_threads
-from .distinctness import InterMap, LabelSets, label_sets, pair_work
+from ..threads import torch_threads
+from .distinctness import InterMap, LabelSets, pair_work
 from .options import EvalOptions, Query, query_set, resolve_options
-from .queryability import query_rows, summarise
-from .resolution import Sweep, built_versions, resolution_table, sweep
+from .queryability import summarise
+from .resolution import Sweep, built_versions, resolution_table
 from .tables import EvalResult, versions
+from .stages import BIG_MAP_BYTES, _encoders, release_pages
 
 # Seconds per unit of each stage's work model (_plan), measured on the sample set as the dashboard's
 # worker runs it (two threads, segmentation mode, load 8-9: sets 12 s, W2 103 s, queries 63 s): they
 # only weigh the stages against each other, so that the bar keeps a steady pace.
 SECONDS_PER = {"sets": 5.5e-10, "w2": 5.0e-11, "queries": 8.3e-10}
 MODE_COST = {"vlmaps": 6.0}  # per-query cost of a mode relative to one scoring pass (others: 1)
-BIG_MAP_BYTES = 512 * 2**20  # feature bytes above which the query stage runs its maps one at a time
 STAGES = ("sets", "w2", "queries")  # the order of a run: the distinctness panels first, the query stages last
 
 
@@ -161,85 +159,6 @@ def _check_maps(maps: Sequence[LatentMap]) -> LabelSet:
         if m.labels is None:
             raise LSMError("the map has no ground-truth labels; an evaluation needs them", path=m.path, field="labels")
     return maps[0].label_set
-
-
-def _encoders(maps: Sequence[LatentMap], encoder, force: bool) -> list:
-    """The text encoder of each map: ``encoder`` (an id or a TextEncoder) or the map's own."""
-    encs = []
-    for m in maps:
-        if encoder is None or isinstance(encoder, str):
-            encs.append(resolve_encoder(m, encoder, force=force))
-        else:
-            check_compatible(m.meta.encoder, m.dim, encoder, force=force, map_name=str(m.path or m.name))
-            encs.append(encoder)
-    return encs
-
-
-def release_pages(m: LatentMap) -> None:
-    """Drop the pages of a memory-mapped feature matrix from this process (``madvise(DONTNEED)``):
-    they stay in the page cache, shared with any other reader (the dashboard's server), and come
-    back on the next access as minor faults. A run touches every feature of a map in a stage, so
-    without this every map it has seen would count in its resident memory until the end; with it,
-    about one map per thread does. Arrays read into memory, and maps not opened read-only, are left
-    alone."""
-    a = m.features
-    while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
-        a = getattr(a, "base", None)
-    # read-only maps only: DONTNEED on a copy-on-write mapping would throw away its private changes
-    if a is not None and getattr(a, "mode", None) == "r" and hasattr(mmap, "MADV_DONTNEED"):
-        try:
-            a._mmap.madvise(mmap.MADV_DONTNEED)
-        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
-            pass
-
-
-def _releasing(progress: Progress, maps: Sequence[LatentMap]) -> Progress:
-    """``progress`` that first drops the pages of ``maps`` (:func:`release_pages`): called after
-    each query, it keeps a stage's resident memory near one pass over one map's features."""
-    def report(fraction: float, message: str = "") -> object:
-        for x in maps:
-            release_pages(x)
-        return None if progress is None else progress(fraction, message)
-    return report
-
-
-def _each_map(fn, maps, names, jobs: int):
-    """``fn(k)`` for every map index, on ``jobs`` threads (in order with one job)."""
-    if jobs == 1 or len(maps) == 1:
-        return [fn(k) for k in range(len(maps))]
-    with ThreadPoolExecutor(max_workers=min(jobs, len(maps)), thread_name_prefix="lsm-eval",
-                            initializer=single_thread_worker) as ex:
-        futs = [ex.submit(fn, k) for k in range(len(maps))]
-        try:
-            return [f.result() for f in futs]
-        except BaseException:
-            for f in futs:
-                f.cancel()
-            raise
-
-
-def _sets_of(m: LatentMap, name: str, opts: EvalOptions, progress: Progress) -> tuple[LabelSets, float]:
-    """The distinctness sets of one map (intra rows and fits) and the seconds they took."""
-    t = time.perf_counter()
-    sets = label_sets(m, name, opts)
-    release_pages(m)
-    tick(progress, 1.0, name)
-    return sets, time.perf_counter() - t
-
-
-def _queries_of(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
-                progress: Progress, built: dict[float, tuple[LatentMap, str]] | None) -> tuple[list, Sweep, dict]:
-    """Queries at the map's cell size, then the resolution sweep (``built``: the same scene built at
-    other cell sizes, {cell size: (map, name)}); their rows and seconds."""
-    t0 = time.perf_counter()
-    n_levels = 1 + len(opts.resolutions)
-    progress = _releasing(progress, [m] + [mb for mb, _ in (built or {}).values()])
-    rows = query_rows(m, name, queries, enc, opts, force, scaled(progress, 0.0, 1 / n_levels, f"queries: {name}"))
-    t1 = time.perf_counter()
-    sw = sweep(m, name, queries, enc, opts, force, rows, scaled(progress, 1 / n_levels, 1.0, f"queries: {name} (cell sizes)"),
-               built=built)
-    tick(progress, 1.0, name)
-    return rows, sw, {"queries": t1 - t0, "resolution": time.perf_counter() - t1}
 
 
 def _map_row(m: LatentMap, name: str, enc) -> dict:
