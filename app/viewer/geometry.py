@@ -161,36 +161,35 @@ class MapGeometry:
         if z is None:
             return None, self.points
         key = round(float(z), 6)
-        with self._lock:
-            hit = self._below.get(key)
-            if hit is not None:
-                self._below.move_to_end(key)
-                return hit
-        rows = np.flatnonzero(self.points[:, 2] <= key).astype(np.int32)
-        hit = (rows, np.ascontiguousarray(self.points[rows]))
-        with self._lock:
-            self._below[key] = hit
-            while len(self._below) > 4:
-                self._below.popitem(last=False)
-        return hit
 
+        def make():
+            rows = np.flatnonzero(self.points[:, 2] <= key).astype(np.int32)
+            return rows, np.ascontiguousarray(self.points[rows])
+        return self._cached(self._below, key, make)
 
     def overview(self, z: float | None, budget: int) -> tuple[np.ndarray, np.ndarray]:
         """(rows, points) of the overview under height ``z`` within ``budget`` points (:func:`budget_rows`
         of the voxels below the cut, labels kept), computed once per (cut, budget) and shared."""
         key = (None if z is None else round(float(z), 6), int(budget))
+
+        def make():
+            drawn = budget_rows(self.indices, self.labels, budget, rows=self.below(z)[0])
+            return drawn, np.ascontiguousarray(self.points[drawn])
+        return self._cached(self._overviews, key, make)
+
+    def _cached(self, cache: OrderedDict, key, make, keep: int = 4):
+        """``cache[key]``, made by ``make()`` outside the lock when missing; the ``keep`` most recently
+        used entries stay (the sessions showing a map mostly share a few cuts and budgets)."""
         with self._lock:
-            hit = self._overviews.get(key)
+            hit = cache.get(key)
             if hit is not None:
-                self._overviews.move_to_end(key)
+                cache.move_to_end(key)
                 return hit
-        rows, _ = self.below(z)
-        drawn = budget_rows(self.indices, self.labels, budget, rows=rows)
-        hit = (drawn, np.ascontiguousarray(self.points[drawn]))
+        hit = make()
         with self._lock:
-            self._overviews[key] = hit
-            while len(self._overviews) > 4:
-                self._overviews.popitem(last=False)
+            cache[key] = hit
+            while len(cache) > keep:
+                cache.popitem(last=False)
         return hit
 
     @property
