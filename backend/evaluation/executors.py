@@ -23,7 +23,7 @@ from ..errors import Cancelled, LSMError
 from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
 from ..metrics import subsample_labels
-from ..metrics.distinctness import CHUNK, _check_mean_term, _nuclear, assemble_pairs
+from ..metrics.distinctness import _check_mean_term, _nuclear, assemble_pairs, column_blocks
 from ..progress import Progress, tick
 from ..threads import torch_threads
 from .distinctness import GroupSet, InterMap, LabelFit, LabelSets, _Tables, _group_tables, inter_map, pair_work
@@ -194,20 +194,6 @@ class Block:
     a: int
     b: int
     work: float
-
-
-def column_blocks(offs: np.ndarray, j0: int, n: int) -> list[tuple[int, int]]:
-    """The partner column blocks of a set whose partners are sets ``j0:n``: as all_pairs_w2 cuts
-    them (about :data:`CHUNK` factor columns each, at least one set)."""
-    out = []
-    a = j0
-    while a < n:
-        b = a + 1
-        while b < n and offs[b + 1] - offs[a] <= CHUNK:
-            b += 1
-        out.append((a, b))
-        a = b
-    return out
 
 
 def plan_blocks(ranks: np.ndarray, g: np.ndarray, dim: int, target: float, group: int = 0) -> list[Block]:

@@ -336,6 +336,21 @@ def w2_samples(X1, X2, *, mean_term: str = "squared") -> float:
     return w2_fitted(fit_gaussian(X1), fit_gaussian(X2), mean_term=mean_term)
 
 
+def column_blocks(offs: np.ndarray, j0: int, n: int) -> list[tuple[int, int]]:
+    """The partner column blocks ``(a, b)`` of a set whose partners are the sorted-order sets ``j0:n``
+    (``offs``: their factors' column offsets): about :data:`CHUNK` factor columns each, at least one
+    set; one GEMM per block in :func:`all_pairs_w2` and in the Ray executor's W2 blocks."""
+    out = []
+    a = j0
+    while a < n:
+        b = a + 1
+        while b < n and offs[b + 1] - offs[a] <= CHUNK:
+            b += 1
+        out.append((a, b))
+        a = b
+    return out
+
+
 def assemble_pairs(results: Sequence[np.ndarray], perm: np.ndarray, first: np.ndarray,
                    sets: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(I, J, W) of the pairs of sorted-order ``sets`` (``results[i]``: W2 of set ``perm[i]`` against
@@ -415,17 +430,12 @@ def all_pairs_w2(fits: Sequence[GaussianFit], groups: Sequence, *, mean_term: st
             if mt_norm:
                 dm = np.sqrt(dm)
             rest = dm + traces[i] + traces[j0:]
-            a = j0
-            while a < n:  # partner factors in column blocks of about CHUNK columns: one GEMM each
-                b = a + 1
-                while b < n and offs[b + 1] - offs[a] <= CHUNK:
-                    b += 1
+            for a, b in column_blocks(offs, j0, n):  # partner factors in column blocks: one GEMM each
                 B = Fi.T @ F_all[:, offs[a]:offs[b]]
                 for j in range(a, b):
                     C = B[:, offs[j] - offs[a]:offs[j + 1] - offs[a]]
                     k = j - j0
                     out[k] = max(rest[k] - 2 * _nuclear(C, float(rest[k])), 0.0)
-                a = b
         results[i] = out
         with lock:
             done[0] += work[i]
