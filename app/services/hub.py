@@ -89,9 +89,19 @@ class Services:
         """Load the encoders and the first map without blocking start-up; start the session janitor."""
         self.catalogue.start_encoders()
         threading.Thread(target=self.catalogue.warm, daemon=True, name="lsm-warm").start()
+        if self.viewer is not None:
+            threading.Thread(target=self._prepare_view, daemon=True, name="lsm-view-warm").start()
         if self._janitor is None:
             self._janitor = threading.Thread(target=self._sweep_loop, daemon=True, name="lsm-sessions")
             self._janitor.start()
+
+    def _prepare_view(self) -> None:
+        """The first map's 3D view made ready as soon as the map is read (the warm-up reads it; this waits
+        for that read): the first picture of a new tab then waits for no numpy (Viewer.prepare)."""
+        try:
+            self.viewer.prepare(self.catalogue.get(self.catalogue.first_id))
+        except Exception:  # noqa: BLE001 - a map that cannot be read is reported by the warm-up
+            pass
 
     def _sweep_loop(self) -> None:
         period = max(0.05, min(30.0, self.sessions.timeout / 3))
@@ -199,7 +209,7 @@ class Services:
         s = self._mutable(sid)
         if s is None:
             return
-        s.camera_reported(pose)
+        s.camera_reported(pose, client_id)
         followers = self.sessions.followers(s.id)
         if followers:
             with self._lock:

@@ -467,11 +467,11 @@ class Session:
             self.camera = pose
             return pose
 
-    def camera_reported(self, pose: CameraPose) -> None:
+    def camera_reported(self, pose: CameraPose, client_id: int | None = None) -> None:
         """A viewer client of this session moved its camera (viser's thread pool; no session lock)."""
         self.camera = pose.as_dict()
         self.touch()
-        self.scene.look(pose)  # under a point budget: what the camera sees is refined (a worker thread)
+        self.scene.look(pose, client_id)  # under a point budget: what the camera sees is refined (a worker thread)
         now = time.monotonic()
         if now - self._camera_event >= CAMERA_EVENT_S:
             self._camera_event = now

@@ -21,7 +21,7 @@ from viser import transforms as vtf
 from backend.latent_map import LatentMap
 
 __all__ = ["CameraPose", "GeometryCache", "MapGeometry", "box_segments", "budget_rows", "camera_looking_at",
-           "grid_rows", "project", "ray_pick", "rect_select", "voxel_shade"]
+           "grid_rows", "pack_points", "project", "ray_pick", "rect_select", "voxel_shade"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -148,8 +148,10 @@ class MapGeometry:
     _shade: np.ndarray | None = None
     _shade_missing: int = 0  # rows of _shade not computed yet (NaN)
     _keys: tuple | None = None  # occupancy_keys(indices), for shading a subset of the rows
+    cell_size: float = 0.0  # edge of a voxel (the precision the packed points must keep)
     _below: OrderedDict = field(default_factory=OrderedDict)
     _overviews: OrderedDict = field(default_factory=OrderedDict)
+    _packed: OrderedDict = field(default_factory=OrderedDict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def below(self, z: float | None) -> tuple[np.ndarray | None, np.ndarray]:
@@ -176,6 +178,17 @@ class MapGeometry:
             drawn = budget_rows(self.indices, self.labels, budget, rows=self.below(z)[0])
             return drawn, np.ascontiguousarray(self.points[drawn])
         return self._cached(self._overviews, key, make)
+
+    def packed(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`pack_points` of one of this map's shared point arrays (an overview's, a cut's), made once:
+        every scene drawing the same overview hands the clients the same packed array."""
+        key = id(pts)
+        hit = self._cached(self._packed, key, lambda: (pts, pack_points(pts, self.cell_size)), keep=8)
+        if hit[0] is not pts:  # an id reused by a new array after the old one was dropped
+            with self._lock:
+                self._packed.pop(key, None)
+            return self.packed(pts)
+        return hit[1]
 
     def _cached(self, cache: OrderedDict, key, make, keep: int = 4):
         """``cache[key]``, made by ``make()`` outside the lock when missing; the ``keep`` most recently
@@ -228,6 +241,26 @@ class MapGeometry:
         if self._keys is None:
             self._keys = occupancy_keys(self.indices)
         return self._keys
+
+
+def pack_points(pts: np.ndarray, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, points - centre) of a node's points, the second as float16 when that keeps every centre
+    within an eighth of a voxel (else float32): half the bytes over the websocket and in the browser.
+
+    float16 has 11 significant bits: around a house's centre (coordinates within +-8 m) the rounding is
+    at most 2 mm, a tenth of a 0.02 m voxel; farther out, or for finer voxels, the points stay float32.
+    The viewer's picking and selections use the map's own float32/float64 centres, never these.
+    """
+    pts = np.asarray(pts, np.float32)
+    if len(pts) == 0:
+        return np.zeros(3), pts
+    lo, hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
+    centre = np.round((lo + hi) / 2.0, 3)
+    r = float(np.max(np.maximum(np.abs(hi - centre), np.abs(lo - centre))))
+    half_ulp = 2.0 ** (np.floor(np.log2(r)) - 11) if r > 0 else 0.0  # float16: 10 stored mantissa bits
+    if r < 60000 and half_ulp <= cell_size / 8.0:
+        return centre, (pts - centre.astype(np.float32)).astype(np.float16)
+    return centre, np.ascontiguousarray(pts - centre.astype(np.float32))
 
 
 # the viewer's fixed light: from the front left, above (world, z up); the least light a side gets
@@ -325,7 +358,7 @@ class GeometryCache:
         pts = np.ascontiguousarray(m.positions, dtype=np.float32)
         g = MapGeometry(pts, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64),
                         _ceiling_z(m, pts), np.asarray(m.indices),
-                        None if m.labels is None else np.asarray(m.labels))
+                        None if m.labels is None else np.asarray(m.labels), cell_size=float(m.cell_size))
         with self._lock:
             return self._by_map.setdefault(m, g)
 

@@ -44,7 +44,7 @@ from backend.errors import LSMError
 from backend.latent_map import LatentMap
 
 from .colours import HIGHLIGHT, SELECTION
-from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments, budget_rows, grid_rows, project
+from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments, budget_rows, grid_rows, pack_points, project
 
 __all__ = ["DEFAULT_POINTS", "MapCloud", "Scene", "Viewer", "ceiling_cut", "check_budget", "client_request_path",
            "pose_of", "session_of_path", "share_points", "SESSION_RE"]
@@ -229,18 +229,19 @@ class MapCloud:
             else len(self._drawn)
         return base + len(self._extra) + sum(len(d) for d in self._detail)
 
-    def _nodes(self) -> list[tuple[str, np.ndarray | None, np.ndarray]]:
-        """(node name, map rows or None for all shown, points) of every node this cloud draws."""
+    def _nodes(self) -> list[tuple[str, np.ndarray | None, np.ndarray | None]]:
+        """(node name, map rows or None for all shown, shared points or None) of every node this cloud
+        draws: the base node's points are a shared array of the map (a cut's, an overview's), the
+        others' are taken from the map's centres when sent."""
         base = f"/maps/m{self.slot}"
         if self._drawn is None:
             out = [(base, None, self._points)]
         else:
             out = [(base, self._drawn, self._drawn_points)]
-        pts = self._geom.points
         if len(self._extra):
-            out.append((base + "_matches", self._extra, pts[self._extra]))
+            out.append((base + "_matches", self._extra, None))
         for k, d in enumerate(self._detail):
-            out.append((base + f"_detail{k}", d, pts[d]))
+            out.append((base + f"_detail{k}", d, None))
         return out
 
     @property
@@ -283,6 +284,7 @@ class Scene:
         self._cut: float | None = None
         self._camera: dict | None = None  # {"pose": {...}} or {"preset": name}
         self._handles: dict[int, tuple[Any, dict[str, Any]]] = {}  # client id -> (client, node name -> handle)
+        self._placed: set[int] = set()  # clients moved to the scene's camera (their reports are looked through)
         self._sent: dict[int, dict[str, _Overlay]] = {}  # client id -> overlay node name -> the overlay it shows
         self._shaded = True
         self._background: tuple[int, int, int] | None = None  # None: viser's own (white)
@@ -369,7 +371,7 @@ class Scene:
             c._drawn, c._drawn_points, c._extra = None, None, empty
             return old is not None
         z = None if self._cut is None else self._cut - float(c.offset[2])
-        reserve = self._budget - int(self._budget * OVERVIEW_SHARE)
+        reserve = self._budget - _overview_points(self._budget)
         base, base_pts = c._geom.overview(z, self._budget - reserve)
         extra = empty
         if c._keep is not None:
@@ -432,20 +434,21 @@ class Scene:
                     new is not None and cloud._keep is not None and np.array_equal(new, cloud._keep))
                 replan = not same
                 cloud._keep = new
-            if replan:
-                old_extra = cloud._extra
-                rebased = self._plan(cloud)
-                cloud._colver += 1
-                if rebased or not np.array_equal(old_extra, cloud._extra):
-                    self._refine()  # sends the new nodes (with the new colours), recolours the others
-                    return
-                self._refine()
+            # the colours of what the clients draw now go out first, on their own (a few bytes per drawn
+            # voxel): the points a new plan adds (matches beyond the overview, a new overview) follow
             self._recolour_nodes(cloud)
+            if replan:
+                self.flush()
+                self._plan(cloud)
+                self._refine()  # sends the nodes that changed (with the new colours); the others stay
 
     def _recolour_nodes(self, c: MapCloud) -> None:
         """Send new colours to every node of ``c`` in every client (the points stay)."""
         c._colver += 1
         nodes = [(name, c._node_colors(rows)) for name, rows, _ in c._nodes()]
+        self._send_colours(c, nodes)
+
+    def _send_colours(self, c: MapCloud, nodes: list) -> None:
         for cid, (_, handles) in self._handles.items():
             sent = self._sent.setdefault(cid, {})
             for name, col in nodes:
@@ -495,10 +498,17 @@ class Scene:
                 self._focus[slot] = np.unique(np.asarray(rows, np.int64))
             self._refine()
 
-    def look(self, pose: CameraPose) -> None:
+    def look(self, pose: CameraPose, client_id: int | None = None) -> None:
         """A client's camera moved: refine what its view frustum shows (at most one computation at a time,
-        on a worker thread, with the latest pose; a camera that sees most of a map drops the detail)."""
+        on a worker thread, with the latest pose; a camera that sees most of a map drops the detail).
+
+        ``client_id``: the client that reported it. A client the scene has not placed at its camera
+        yet (a tab that just connected reports viser's default camera first) is not looked through:
+        its default camera sees a corner of the house, which would send detail the preset's view
+        (moments later) drops again, in the middle of the first picture."""
         with self._lock:
+            if client_id is not None and self._camera is not None and client_id not in self._placed:
+                return
             self._look_pose = pose
             if self._look_busy or not any(c._drawn is not None for c in self._clouds):
                 return
@@ -515,10 +525,15 @@ class Scene:
                 clouds = [c for c in self._clouds if c._drawn is not None]
             for c in clouds:
                 try:
-                    uv, depth = project(c.shown_positions(), pose)
+                    # zoomed in? told by the overview (a uniform sample of the shown voxels, 5-10x fewer);
+                    # only then is every shown voxel projected, for the rows to refine
+                    ov = c._drawn_points
+                    inside = _in_view(ov.astype(np.float64) + c.offset, pose) if ov is not None else None
+                    zoomed = inside is None or int(inside.sum()) < ZOOM_SHARE * len(inside)
+                    if zoomed:
+                        inside = _in_view(c.shown_positions(), pose)
                 except Exception:  # noqa: BLE001 - a degenerate camera
                     continue
-                inside = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1)
                 n_in = int(inside.sum())
                 zoomed = n_in < ZOOM_SHARE * len(inside)
                 new = np.asarray(c.rows, np.int64)[inside] if zoomed and n_in else None
@@ -575,6 +590,8 @@ class Scene:
             order = todo[np.random.default_rng(0).permutation(len(todo))]
             for k in range(0, len(order), CHUNK):
                 chunk = np.sort(order[k:k + CHUNK])
+                if self._shaded:
+                    c._geom.shade_of(chunk)  # the chunk's light, before the lock: a query never waits for it
                 with self._lock:
                     if gen != self._refine_gen or c not in self._clouds:
                         return
@@ -806,6 +823,8 @@ class Scene:
                 client.camera.look_at = pose["look_at"]
         except (AssertionError, ValueError, RuntimeError):  # camera not reported yet / degenerate / gone
             return False
+        with self._lock:
+            self._placed.add(client.client_id)
         return True
 
     # -------------------------------------------------------------- clients
@@ -825,6 +844,7 @@ class Scene:
         with self._lock:
             _, handles = self._handles.pop(client.client_id, (None, {}))
             self._sent.pop(client.client_id, None)
+            self._placed.discard(client.client_id)
         for h in handles.values():
             try:
                 h.remove()
@@ -840,6 +860,7 @@ class Scene:
         with self._lock:
             self._handles.pop(client_id, None)
             self._sent.pop(client_id, None)
+            self._placed.discard(client_id)
 
     @property
     def n_clients(self) -> int:
@@ -919,16 +940,26 @@ class Scene:
             self._handles.pop(client.client_id, None)
             self._sent.pop(client.client_id, None)
 
-    def _add_cloud(self, client: Any, c: MapCloud, name: str, rows: np.ndarray | None, pts: np.ndarray) -> Any:
-        """One node of ``c``: the points of map ``rows`` (None: every shown voxel) with their colours."""
+    def _add_cloud(self, client: Any, c: MapCloud, name: str, rows: np.ndarray | None,
+                   pts: np.ndarray | None) -> Any:
+        """One node of ``c``: the points of map ``rows`` (None: every shown voxel) with their colours.
+
+        ``pts``: the node's points when they are a shared array of the map (packed once for every
+        client and scene: :meth:`MapGeometry.packed`), else None (taken from the map's centres and
+        packed here). Packed: relative to their centre (the node's position), float16 when that keeps
+        them within an eighth of a voxel (:func:`~app.viewer.geometry.pack_points`)."""
         col = c._node_colors(rows)
-        if len(pts) == 0:  # viser needs at least one point; park it out of sight
-            pts, col = np.full((1, 3), -1e6, np.float32), c._colors[:1]
+        if pts is not None:
+            centre, arr = c._geom.packed(pts)
+        else:
+            centre, arr = pack_points(c._geom.points[rows], c.latent_map.cell_size)
+        if len(arr) == 0:  # viser needs at least one point; park it out of sight
+            centre, arr, col = np.zeros(3), np.full((1, 3), -1e6, np.float32), c._colors[:1]
         h = client.scene.add_point_cloud(
-            name, pts, col, position=tuple(float(v) for v in c.offset),
-            point_size=c.latent_map.cell_size * self._point_scale, point_shape="square", precision="float32",
-            point_shading="flat")
-        share_points(h, pts)
+            name, arr, col, position=tuple(float(v) for v in c.offset + centre),
+            point_size=c.latent_map.cell_size * self._point_scale, point_shape="square",
+            precision="float16" if arr.dtype == np.float16 else "float32", point_shading="flat")
+        share_points(h, arr)
         return h
 
     def _add_overlay(self, client: Any, name: str, ov: _Overlay) -> Any:
@@ -940,6 +971,17 @@ class Scene:
             return client.scene.add_label(name, a["text"], position=a["position"], anchor="bottom-center")
         return client.scene.add_line_segments(name, a["points"], colors=a["colors"], thickness=a["thickness"],
                                               thickness_units="screen")
+
+
+def _overview_points(budget: int) -> int:
+    """The points of a map's overview under ``budget`` (the rest is kept for matches and detail)."""
+    return int(budget * OVERVIEW_SHARE)
+
+
+def _in_view(positions: np.ndarray, pose: CameraPose) -> np.ndarray:
+    """(N,) bool: the positions inside the camera's view frustum."""
+    uv, depth = project(positions, pose)
+    return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= 1)
 
 
 def ceiling_cut(clouds: Sequence[MapCloud]) -> float | None:
@@ -1091,6 +1133,20 @@ class Viewer:
             with self._lock:
                 self._broadcast.append(s)
         return s
+
+    def prepare(self, m: LatentMap, *, shaded: bool = True) -> None:
+        """Make what a new tab's first picture of ``m`` needs before any tab asks (e.g. when the map has
+        loaded): its geometry, the rows under its ceiling (the default cut), the overview of the default
+        budget, its packed points and their light. Shared by every scene (:class:`GeometryCache`), so a
+        tab's first scene message is sent at once instead of after ~2 s of numpy on a 2.5M-voxel map."""
+        g = self.geometry(m)
+        rows, pts = g.below(g.ceiling_z)
+        n = m.n if rows is None else len(rows)
+        if n > self.points:
+            rows, pts = g.overview(g.ceiling_z, _overview_points(self.points))
+        g.packed(pts)
+        if shaded:
+            g.shade_of(rows)
 
     # -------------------------------------------------------------- callbacks
     def on_connect(self, func: Callable[[str | None, Any], None]) -> Callable:
