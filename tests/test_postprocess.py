@@ -15,6 +15,7 @@ from scipy import ndimage
 from backend import LatentMap
 from backend.errors import LSMError
 from backend.evaluation import make_options
+from backend.query.postprocess import _graph
 from backend.query import PostProcess, QueryParams, postprocess, query_schema, run_query
 
 CROSS = ndimage.generate_binary_structure(3, 1)
@@ -271,8 +272,9 @@ def test_blur_batches_in_parallel_equal_the_dense_reference(monkeypatch):
 
 def test_cost_follows_the_voxels_near_the_mask():
     """Two rooms 4 km apart at 0.02 m (a dense grid of the box would have ~7e11 cells): the
-    steps touch the room with the mask only, never build the map's dense grid, and give what that
-    room alone gives."""
+    per-map structures follow the voxels (one neighbour row per voxel, tiles that hold voxels), a
+    query blurs the tiles near its mask only (the far room's occupancy term is never made), and the
+    result is what that room alone gives."""
     occ, parts = room()
     idx = np.argwhere(occ)
     far = idx + np.array([200_000, -150_000, 3])
@@ -281,7 +283,15 @@ def test_cost_follows_the_voxels_near_the_mask():
     mask = np.concatenate([parts["floor"][tuple(idx.T)], np.zeros(len(far), bool)])
     t = time.perf_counter()
     got = postprocess(m, mask, PostProcess())
-    assert time.perf_counter() - t < 10 and m._grid is None
+    assert time.perf_counter() - t < 10
+    g = _graph(m)
+    st = PostProcess().in_cells(0.02)
+    tiles = g.tiles(st.radius)
+    assert g.nbr.shape == (m.n, 6) and tiles.k <= 2 * 8  # each room spans at most 2 x 2 x 2 tiles of side 36
+    (den, done), = g._occ.values()
+    blurred = np.zeros(m.n, bool)
+    blurred[g.order] = done[tiles.own]
+    assert blurred[:len(idx)].any() and not blurred[len(idx):].any()
     alone = postprocess(_map(idx, 0.02), mask[:len(idx)], PostProcess())
     assert np.array_equal(got[:len(idx)], alone) and not got[len(idx):].any()
     assert not postprocess(m, np.zeros(m.n, bool), PostProcess()).any()

@@ -22,6 +22,7 @@ Where the steps run (``PostProcess.where``):
 from __future__ import annotations
 
 import itertools
+import threading
 
 import numpy as np
 from scipy import ndimage
@@ -53,7 +54,7 @@ def postprocess(m: LatentMap, mask: np.ndarray, pp: PostProcess) -> np.ndarray:
         return mask.copy()
     st = pp.in_cells(m.cell_size)
     if pp.where == "3d":
-        return _occupied(m.indices, mask, st, pp.truncate)
+        return _occupied(m, mask, st, pp.truncate)
     if pp.where == "3d-dense":
         if not mask.any():
             return mask.copy()
@@ -86,23 +87,21 @@ def postprocess(m: LatentMap, mask: np.ndarray, pp: PostProcess) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- 3d: occupied voxels
-def _occupied(indices: np.ndarray, mask: np.ndarray, st: Steps, truncate: float) -> np.ndarray:
-    """Closing, normalised blur, threshold and dilation on the occupied voxels ``indices``."""
+def _occupied(m: LatentMap, mask: np.ndarray, st: Steps, truncate: float) -> np.ndarray:
+    """Closing, normalised blur, threshold and dilation on the occupied voxels of ``m``."""
     out = np.zeros(len(mask), dtype=bool)
     if not mask.any():
         return out
-    rows = _near(indices, mask, st.reach)
-    vox = _Voxels(indices[rows])
-    rows = rows[vox.order]
-    m = mask[rows]
+    g = _graph(m)
+    x = mask[g.order]
     if st.closing:
-        m = _close(vox, m, st.closing)
+        x = _close(g, x, st.closing)
     if st.sigma > 0:
-        r = _normalised_blur(vox.loc, m, st.sigma, st.radius, truncate)
-        m = r > 0.5 if st.threshold else r > 0
+        r = g.blur(x, st.sigma, st.radius, truncate)
+        x = r > 0.5 if st.threshold else r > 0
     if st.dilation:
-        m = _spread(vox, m, None, st.dilation) >= 0
-    out[rows] = m
+        x = _spread(g, x, None, st.dilation) >= 0
+    out[g.order] = x
     return out
 
 
@@ -121,26 +120,6 @@ def _member(sorted_keys: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.where(sorted_keys[i] == q, i, -1)
 
 
-def _distinct(keys: np.ndarray, dims) -> np.ndarray:
-    """The sorted distinct ``keys`` of a box of ``dims`` (through a table when the box is small)."""
-    cells = int(np.prod(np.asarray(dims, dtype=np.float64)))
-    if cells > _LUT_CELLS:
-        return np.unique(keys)
-    table = np.zeros(cells, dtype=bool)
-    table[keys] = True
-    return np.flatnonzero(table)
-
-
-def _present(keys: np.ndarray, q: np.ndarray, dims) -> np.ndarray:
-    """Whether each of ``q`` is one of ``keys`` (keys of a box of ``dims``)."""
-    cells = int(np.prod(np.asarray(dims, dtype=np.float64)))
-    if cells > _LUT_CELLS:
-        return _member(np.unique(keys), q) >= 0
-    table = np.zeros(cells, dtype=bool)
-    table[keys] = True
-    return table[q]
-
-
 def _lookup(sorted_keys: np.ndarray, dims):
     """A function giving the position of keys in ``sorted_keys`` (-1 where absent): a table over
     the box of ``dims`` when it is small (coarse tiles), else binary search."""
@@ -154,40 +133,53 @@ def _lookup(sorted_keys: np.ndarray, dims):
 
 def _check_box(dims) -> None:
     if float(np.prod(np.asarray(dims, dtype=np.float64))) >= _MAX_KEY:
-        raise LSMError(f"the mask's neighbourhood spans {tuple(int(d) for d in dims)} cells, too large to index",
+        raise LSMError(f"the map's occupied voxels span {tuple(int(d) for d in dims)} cells, too large to index",
                        field="postprocess")
 
 
-def _near(indices: np.ndarray, mask: np.ndarray, reach: int) -> np.ndarray:
-    """Rows of the occupied voxels within Chebyshev distance ``reach`` of the mask (and some more):
-    those in the blocks of side >= reach that hold a mask voxel or touch one. Every voxel the steps
-    read or write is among them; one pass over the voxel list, no dense grid."""
-    q = max(16, int(reach))
-    blk = np.floor_divide(indices.astype(np.int64), q)
-    blk -= blk.min(axis=0) - 1
-    dims = blk.max(axis=0) + 2
-    _check_box(dims)
-    key = _linear(blk, dims)
-    mb = np.unique(key[mask])
-    mc = np.stack(np.unravel_index(mb, tuple(int(d) for d in dims)), axis=1)
-    cand = np.unique(np.concatenate([_linear(mc + np.array(o), dims)
-                                     for o in itertools.product((-1, 0, 1), repeat=3)]))
-    return np.flatnonzero(_present(cand, key, dims))
+def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The concatenation of ``arange(lo[i], hi[i])`` over i (int64)."""
+    n = hi - lo
+    nz = n > 0
+    lo, hi, n = lo[nz], hi[nz], n[nz]
+    if not len(n):
+        return np.zeros(0, dtype=np.int64)
+    step = np.ones(int(n.sum()), dtype=np.int64)
+    step[0] = lo[0]
+    step[np.cumsum(n)[:-1]] = lo[1:] - hi[:-1] + 1
+    return np.cumsum(step)
 
 
-class _Voxels:
-    """A set of occupied voxels sorted by linear key in their box (one empty cell of margin, so a
-    neighbour key never wraps) and their 6-neighbour table (made once: two binary searches of
-    sorted keys, the z neighbours by adjacency), so each step of a spread is a gather."""
+def _graph(m: LatentMap) -> "_Graph":
+    """The post-processing structures of ``m``'s occupied voxels (made once per map and kept on it:
+    they depend on the voxels only, never on a mask or a query; several sessions share them)."""
+    g = getattr(m, "_postprocess_graph", None)
+    if g is None:
+        with m.__dict__.setdefault("_postprocess_lock", threading.Lock()):  # setdefault is atomic
+            g = getattr(m, "_postprocess_graph", None)
+            if g is None:
+                g = _Graph(m)
+                m._postprocess_graph = g
+    return g
 
-    def __init__(self, idx: np.ndarray):
-        loc = idx.astype(np.int64) - (idx.min(axis=0).astype(np.int64) - 1)
-        dims = loc.max(axis=0) + 2
+
+class _Graph:
+    """A map's occupied voxels sorted by linear key in their box (one empty cell of margin, so a
+    neighbour key never wraps), their 6-neighbour table (so each step of a spread is a gather) and,
+    per kernel radius, a cut of space into tiles (:class:`_Tiles`) with, per blur, the occupancy
+    term G*O of the normalised blur of every tile a query has reached so far (it depends on the
+    voxels only: a query computes the mask's term G*C and reads G*O from here)."""
+
+    _KEEP = 3  # tile cuts and occupancy blurs kept (sizes in metres can change between queries)
+
+    def __init__(self, m: LatentMap):
+        keys, order, off, shape = m._index  # sorted keys of the map's box, and their rows
+        self.order = order
+        loc = m.indices[order].astype(np.int64) - (off - 1)
+        dims = np.asarray(shape, dtype=np.int64) + 2
         _check_box(dims)
+        self.loc = loc  # coordinates >= 1, sorted by key (C order: the same order as the map's keys)
         keys = _linear(loc, dims)
-        self.order = np.argsort(keys, kind="stable")
-        self.keys = keys = keys[self.order]
-        self.loc = loc[self.order]  # coordinates >= 1
         n = len(keys)
         # nbr[i, j]: the row of voxel i's neighbour along +x, +y, +z (j = 0, 1, 2) and -x, -y, -z (3, 4, 5), or -1
         self.nbr = nbr = np.full((n, 6), -1, dtype=np.int32 if n < 2 ** 31 else np.int64)
@@ -199,140 +191,256 @@ class _Voxels:
             i = np.minimum(np.searchsorted(keys, q), n - 1)
             src = np.flatnonzero(keys[i] == q)
             nbr[src, j], nbr[i[src], j + 3] = i[src], src
+        self._lock = threading.Lock()
+        self._tiles: dict[int, _Tiles] = {}
+        self._occ: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def neighbours(self, rows: np.ndarray) -> np.ndarray:
         """The occupied 6-neighbours of voxels ``rows`` (with repeats)."""
         found = self.nbr[rows].ravel()
         return found[found >= 0]
 
+    def tiles(self, radius: int) -> "_Tiles":
+        with self._lock:
+            t = self._tiles.get(radius)
+        if t is None:
+            t = _Tiles(self.loc, radius)
+            with self._lock:
+                t = self._tiles.setdefault(radius, t)
+                while len(self._tiles) > self._KEEP:
+                    self._tiles.pop(next(iter(self._tiles)))
+        return t
 
-def _spread(vox: _Voxels, seeds: np.ndarray, within: np.ndarray | None, depth: int) -> np.ndarray:
+    def blur(self, x: np.ndarray, sigma: float, radius: int, truncate: float) -> np.ndarray:
+        """r = G*x / G*occupied at every voxel (sorted order), 0 where no voxel of ``x`` is within
+        ``radius`` (see :func:`_normalised_blur`)."""
+        n = len(x)
+        r = np.zeros(n)
+        if radius == 0 or not x.any():
+            r[x] = 1.0
+            return r
+        t = self.tiles(radius)
+        w = _weights(sigma, radius)
+        ins = x[t.row]  # each source entry: in the mask?
+        cnt = np.bincount(t.slot, weights=ins, minlength=t.k)
+        active = cnt > 0
+        full = active & (cnt == t.count)  # every source of the grown tile is in the mask: the same sums
+        r[full[t.own]] = 1.0
+        part = active & ~full
+        if not part.any():
+            return r
+        key = (float(sigma), int(radius), float(truncate))
+        with self._lock:  # one query fills the occupancy term of tiles no query has reached yet
+            occ = self._occ.get(key)
+            if occ is None:
+                occ = self._occ[key] = (np.zeros(n), np.zeros(t.k, dtype=bool))
+                while len(self._occ) > self._KEEP:
+                    self._occ.pop(next(iter(self._occ)))
+            den, done = occ
+            need = part & ~done
+            if need.any():
+                t.sums(need, None, w, sigma, truncate, den)
+                done |= need
+        num = np.zeros(n)
+        t.sums(part, x, w, sigma, truncate, num)
+        sel = part[t.own]
+        r[sel] = num[sel] / den[sel]  # den >= w[radius]^3 > 0: a voxel is its own source
+        return r
+
+
+def _weights(sigma: float, radius: int) -> np.ndarray:
+    x = np.arange(-radius, radius + 1)
+    w = np.exp(-0.5 / (sigma * sigma) * x ** 2)  # scipy.ndimage's Gaussian weights
+    return w / w.sum()
+
+
+_BITS = 21  # bits per axis of a packed position (a grown tile's side p < 2^21)
+
+
+def _pack(rem: np.ndarray, shift) -> np.ndarray:
+    """Positions ``rem + shift`` (n, 3), each in [0, 2^21), packed into one int64 (one gather
+    instead of three when they are sorted)."""
+    r = rem.astype(np.int64) + np.asarray(shift, dtype=np.int64)
+    return (r[:, 0] << (2 * _BITS)) | (r[:, 1] << _BITS) | r[:, 2]
+
+
+def _unpack(k: np.ndarray) -> np.ndarray:
+    """The (n, 3) int64 positions of :func:`_pack`."""
+    mask = (1 << _BITS) - 1
+    return np.stack([k >> (2 * _BITS), (k >> _BITS) & mask, k & mask], axis=1)
+
+
+class _Tiles:
+    """Space cut into tiles of side B = max(16, 6 radius) over a map's occupied voxels ``loc``
+    (coordinates >= 1): each tile's sources (the voxels of the tile grown by ``radius``: its own,
+    and its neighbours' within ``radius`` of it) sorted by tile, with their positions in the grown
+    tile, and the pass order of each tile (see :func:`_normalised_blur`). Mask-independent."""
+
+    def __init__(self, loc: np.ndarray, radius: int):
+        self.radius = radius
+        self.b = b = max(16, 6 * radius)
+        self.p = p = b + 2 * radius
+        small = int(loc.max(initial=0)) + b < 2 ** 31  # int32 arithmetic is several times faster
+        loc = loc.astype(np.int32 if small else np.int64) + b  # tile indices >= 1: neighbours' indices >= 0
+        tile = loc // b
+        rem = (loc - tile * b).astype(np.int16 if b < 2 ** 15 else np.int64)
+        del loc
+        tdims = tile.max(axis=0).astype(np.int64) + 2
+        _check_box(tdims)
+        tkey = _linear(tile, tdims)
+        del tile
+        tiles = np.unique(tkey)
+        self.k = k = len(tiles)
+        slot_of = _lookup(tiles, tdims)
+        sdt = np.uint16 if k < 2 ** 16 else np.int32 if k < 2 ** 31 else np.int64  # uint16: a radix sort
+        self.own = own = slot_of(tkey).astype(sdt)
+        self.tpos = rem + np.int16(radius)  # each voxel's position in its own grown tile
+        n = len(rem)
+        rdt = np.int32 if n < 2 ** 31 else np.int64
+        near = {0: None, -1: rem < radius, 1: rem >= b - radius}  # per offset, per axis
+        slots, packs, rows = [], [], []
+        for o in itertools.product((0, -1, 1), repeat=3):
+            ok = [near[o[a]][:, a] for a in range(3) if o[a]]
+            if ok:
+                rw = np.flatnonzero(np.logical_and.reduce(ok)).astype(rdt)
+                sl = slot_of(tkey[rw] + int((o[0] * tdims[1] + o[1]) * tdims[2] + o[2]))
+                hit = sl >= 0
+                rw, sl = rw[hit], sl[hit].astype(sdt)
+                r3 = rem[rw]
+            else:
+                rw, sl, r3 = np.arange(n, dtype=rdt), own, rem
+            slots.append(sl)
+            packs.append(_pack(r3, radius - b * np.array(o)))  # positions in the grown tile, in [0, p)
+            rows.append(rw)
+        del near, tkey
+        slot = np.concatenate(slots)
+        del slots
+        by = np.argsort(slot, kind="stable")
+        self.slot = slot[by]
+        del slot
+        self.pack = np.concatenate(packs)[by]
+        del packs
+        self.row = np.concatenate(rows)[by]
+        del rows, by
+        self.starts = np.searchsorted(self.slot, np.arange(k + 1))
+        self.count = np.diff(self.starts)
+        self.targets = np.argsort(self.own, kind="stable")  # voxels by their own tile
+        self.tstarts = np.searchsorted(self.own[self.targets], np.arange(k + 1))
+        # the pass order of each tile, from its sources (in batches: the row tables are k p^2 cells)
+        self.perm = np.zeros(k, dtype=np.int64)
+        most = max(1, _TABLE // (p * p))
+        for t0 in range(0, k, most):
+            t1 = min(k, t0 + most)
+            e0, e1 = self.starts[t0], self.starts[t1]
+            self.perm[t0:t1] = _pass_orders(self.slot[e0:e1].astype(np.int64) - t0, _unpack(self.pack[e0:e1]),
+                                            t1 - t0, p)
+
+    def sums(self, tiles: np.ndarray, within: np.ndarray | None, w: np.ndarray, sigma: float, truncate: float,
+             out: np.ndarray) -> None:
+        """G * (the sources of ``within``, every source if None) at the voxels of the ``tiles``
+        (bool per tile), written into ``out`` (per voxel); batches of whole tiles of about
+        :data:`_CHUNK` sources, spread over the product workers (disjoint tiles, disjoint voxels)."""
+        sel = np.flatnonzero(tiles)
+        p, b, radius = self.p, self.b, self.radius
+        most = max(1, _TABLE // (p * p))
+        size = self.count if within is None else np.bincount(self.slot, weights=within[self.row], minlength=self.k)
+        size = size[sel]
+        acc = np.concatenate([[0], np.cumsum(size)])
+        cut = [0]
+        for i in range(1, len(sel) + 1):
+            if acc[i] - acc[cut[-1]] >= _CHUNK or i - cut[-1] >= most or i == len(sel):
+                cut.append(i)
+        blur = dict(sigma=sigma, truncate=truncate, p=p, b=b, radius=radius)
+
+        def batch(i0: int, i1: int) -> None:
+            tl = sel[i0:i1]
+            k = len(tl)
+            e = _ranges(self.starts[tl], self.starts[tl + 1])
+            if within is not None:
+                e = e[within[self.row[e]]]
+            s = np.searchsorted(tl, self.slot[e])  # local tile numbers
+            ps = _unpack(self.pack[e])
+            v = np.ones((len(e), 1))
+            tg = self.targets[_ranges(self.tstarts[tl], self.tstarts[tl + 1])]
+            ts = np.searchsorted(tl, self.own[tg])
+            perms = self.perm[tl]
+            for perm in np.unique(perms):
+                mine = perms == perm
+                keep = mine[s]
+                axes = _PERMS[perm]
+                gs, gp, gv = s[keep], ps[keep], v[keep]
+                for axis in axes[:2]:
+                    gs, gp, gv = _blur_rows(gs, gp, gv, axis, k, **blur)
+                at = mine[ts]
+                out[tg[at]] = _sums_at(gs, gp, gv, axes[2], k, p, ts[at], self.tpos[tg[at]].astype(np.int64), w)[:, 0]
+
+        def job(j0: int, j1: int) -> None:
+            for j in range(j0, j1):
+                batch(cut[j], cut[j + 1])
+
+        parallel_blocks(len(cut) - 1, 1, job)
+
+
+def _spread(g: _Graph, seeds: np.ndarray, within: np.ndarray | None, depth: int) -> np.ndarray:
     """Cross steps from ``seeds`` over occupied voxels (only into ``within`` if given), at most
     ``depth``: the number of steps to each voxel, -1 where not reached. ``>= 0`` is ``depth``
     iterations of the cross's dilation restricted to the occupied voxels."""
     dist = np.full(len(seeds), -1, dtype=np.int32)
     dist[seeds] = 0
     front = np.flatnonzero(seeds)
+    slot = None  # scratch: the last write to a voxel wins, so one copy of each repeated neighbour is kept
     for d in range(1, depth + 1):
         if not len(front):
             break
-        nb = vox.neighbours(front)
+        nb = g.neighbours(front)
         nb = nb[dist[nb] < 0]
         if within is not None:
             nb = nb[within[nb]]
         dist[nb] = d
-        front = np.flatnonzero(dist == d) if 8 * len(nb) > len(dist) else np.unique(nb)
+        if 8 * len(nb) > len(dist):
+            front = np.flatnonzero(dist == d)
+        else:  # the distinct neighbours without a sort (order does not matter: the next step is a gather)
+            if slot is None:
+                slot = np.empty(len(dist), dtype=np.int64)
+            at = np.arange(len(nb))
+            slot[nb] = at
+            front = nb[slot[nb] == at]
     return dist
 
 
-def _close(vox: _Voxels, m: np.ndarray, k: int) -> np.ndarray:
+def _close(g: _Graph, m: np.ndarray, k: int) -> np.ndarray:
     """``k`` dilations then ``k`` erosions with the cross on the occupied voxels: dilation adds
     occupied neighbours; erosion removes a voxel with an occupied neighbour outside the set
     (empty cells do not erode). The erosions of the grown set Y remove exactly the voxels within k
     steps, through Y, of its occupied outside neighbours (those k + 1 steps from the mask), so one
     spread from that rim does them. Contains ``m``."""
-    d = _spread(vox, m, None, k + 1)
+    d = _spread(g, m, None, k + 1)
     grown = (d >= 0) & (d <= k)
-    return grown & (_spread(vox, d == k + 1, grown, k) < 0)
+    return grown & (_spread(g, d == k + 1, grown, k) < 0)
 
 
-def _normalised_blur(loc: np.ndarray, mask: np.ndarray, sigma: float, radius: int, truncate: float) -> np.ndarray:
-    """r = G*mask / G*occupied at every voxel of ``loc`` (unique occupied voxels, coordinates
-    >= 0), G the Gaussian of ``sigma`` cells truncated at ``radius`` cells per axis, zero outside
-    the occupied set: what scipy.ndimage.gaussian_filter(mode="constant") gives on the dense grid,
-    divided. 0 where no mask voxel is within ``radius``.
+def _normalised_blur(m: LatentMap, mask: np.ndarray, sigma: float, radius: int, truncate: float) -> np.ndarray:
+    """r = G*mask / G*occupied at every voxel of ``m`` (rows of the map), G the Gaussian of
+    ``sigma`` cells truncated at ``radius`` cells per axis, zero outside the occupied set: what
+    scipy.ndimage.gaussian_filter(mode="constant") gives on the dense grid, divided. 0 where no
+    mask voxel is within ``radius``.
 
     Space is cut into tiles of side B = max(16, 6 radius); a tile holding a voxel within
-    ``radius`` of the mask is blurred from the voxels of its tile grown by ``radius`` (the sources), separably: a
-    pass along one axis over the rows of that grown tile that hold a non-zero value (keeping the
-    tile's interior along that axis), then along a second, then the sums along the third read at
-    the tile's voxels only. The axis along which the tile's voxels fill the most rows (a surface's
-    normal) goes last, so a surface stays a surface until the final sums and the work follows the
-    occupied voxels, not the tiles' volume. A tile whose sources all lie in the mask has ratio 1.
+    ``radius`` of the mask is blurred from the voxels of its tile grown by ``radius`` (the
+    sources), separably: a pass along one axis over the rows of that grown tile that hold a
+    non-zero value (keeping the tile's interior along that axis), then along a second, then the
+    sums along the third read at the tile's voxels only. The axis along which the tile's voxels
+    fill the most rows (a surface's normal) goes last, so a surface stays a surface until the
+    final sums and the work follows the occupied voxels, not the tiles' volume. A tile whose
+    sources all lie in the mask has ratio 1. The mask's term G*mask is made from the mask's
+    voxels only; the occupancy term G*occupied depends on the voxels alone and is made once per
+    map, blur size and tile (:class:`_Graph`), so later queries do not pay it again.
     """
-    n = len(loc)
-    r = np.zeros(n)
-    if radius == 0 or not mask.any():
-        r[mask] = 1.0
-        return r
-    b = max(16, 6 * radius)
-    p = b + 2 * radius
-    loc = loc.astype(np.int64) + b  # tile indices >= 1: a tile's neighbours have indices >= 0
-    tile = loc // b
-    rem = loc - tile * b
-    tdims = tile.max(axis=0) + 2
-    _check_box(tdims)
-    tkey = _linear(tile, tdims)
-    # the tiles the mask's kernels reach (per axis, the tiles of c - radius and c + radius)
-    c = loc[mask]
-    scale = np.array([tdims[1] * tdims[2], tdims[2], 1], dtype=np.int64)
-    ends = [[(c[:, a] + e) // b * scale[a] for e in (-radius, radius)] for a in range(3)]
-    reached = _distinct(np.concatenate([ends[0][i] + ends[1][j] + ends[2][k]
-                                        for i, j, k in itertools.product((0, 1), repeat=3)]), tdims)
-    act = reached[_present(tkey, reached, tdims)]  # reached tiles that hold voxels
-    slot_of = _lookup(act, tdims)
-    own = slot_of(tkey)  # each voxel's tile slot (-1: not blurred, r = 0)
-    # sources: every voxel in each grown tile it lies in (its own, and a neighbour within radius)
-    near = {0: None, -1: rem < radius, 1: rem >= b - radius}  # per offset, per axis
-    slots, poss, srcs = [], [], []
-    for o in itertools.product((0, -1, 1), repeat=3):
-        ok = [near[o[a]][:, a] for a in range(3) if o[a]]
-        rows = np.flatnonzero(np.logical_and.reduce(ok)) if ok else np.arange(n)
-        s = slot_of(tkey[rows] + int((o[0] * tdims[1] + o[1]) * tdims[2] + o[2]))
-        hit = s >= 0
-        rows = rows[hit]
-        slots.append(s[hit])
-        poss.append((rem[rows] + (radius - b * np.array(o))).astype(np.int16))  # in [0, p)
-        srcs.append(mask[rows])
-    slot, pos, inmask = np.concatenate(slots), np.concatenate(poss), np.concatenate(srcs)
-    del slots, poss, srcs
-    by = np.argsort(slot, kind="stable")
-    slot, pos, inmask = slot[by], pos[by], inmask[by]
-    targets = np.flatnonzero(own >= 0)
-    targets = targets[np.argsort(own[targets], kind="stable")]
-    # batches of whole tiles: about _CHUNK sources, and row tables of at most _TABLE cells
-    starts = np.searchsorted(slot, np.arange(len(act) + 1))
-    tstarts = np.searchsorted(own[targets], np.arange(len(act) + 1))
-    most = max(1, _TABLE // (p * p))
-    cut = [0]
-    for t in range(1, len(act) + 1):
-        if starts[t] - starts[cut[-1]] >= _CHUNK or t - cut[-1] >= most or t == len(act):
-            cut.append(t)
-    x = np.arange(-radius, radius + 1)
-    w = np.exp(-0.5 / (sigma * sigma) * x ** 2)  # scipy.ndimage's Gaussian weights
-    w /= w.sum()
-    blur = dict(sigma=sigma, truncate=truncate, p=p, b=b, radius=radius)
-
-    def batch(t0: int, t1: int) -> None:
-        k = t1 - t0
-        s, ps, v = slot[starts[t0]:starts[t1]] - t0, pos[starts[t0]:starts[t1]], inmask[starts[t0]:starts[t1]]
-        tg_all = targets[tstarts[t0]:tstarts[t1]]
-        # a tile whose sources are all in the mask has ratio 1 (num and den are the same sums)
-        full = np.bincount(s, weights=v, minlength=k) == np.bincount(s, minlength=k)
-        r[tg_all[full[own[tg_all] - t0]]] = 1.0
-        part = ~full[s]
-        s, ps = s[part], ps[part]
-        v = np.ones((len(s), 2))  # channels: the mask, the occupied set
-        v[:, 0] = inmask[starts[t0]:starts[t1]][part]
-        orders = _pass_orders(s, ps, k, p)
-        for perm in np.unique(orders[~full]):
-            tiles = (orders == perm) & ~full
-            keep = tiles[s]
-            axes = _PERMS[perm]
-            gs, gp, gv = s[keep], ps[keep], v[keep]
-            for axis in axes[:2]:
-                gs, gp, gv = _blur_rows(gs, gp, gv, axis, k, **blur)
-            tg = tg_all[tiles[own[tg_all] - t0]]
-            num, den = _sums_at(gs, gp, gv, axes[2], k, p, own[tg] - t0, rem[tg] + radius, w)
-            r[tg] = np.divide(num, den, out=np.zeros(len(tg)), where=den > 0)
-
-    # the batches are independent (disjoint tiles, disjoint voxels of r): spread over the product workers
-    def job(i0: int, i1: int) -> None:
-        for i in range(i0, i1):
-            batch(cut[i], cut[i + 1])
-
-    parallel_blocks(len(cut) - 1, 1, job)
-    return r
+    g = _graph(m)
+    r = g.blur(np.asarray(mask, dtype=bool)[g.order], sigma, radius, truncate)
+    out = np.empty_like(r)
+    out[g.order] = r
+    return out
 
 
 _PERMS = tuple(itertools.permutations(range(3)))
@@ -385,7 +493,7 @@ def _blur_rows(slot, pos, vals, axis, k, *, sigma, truncate, p, b, radius):
     u, w = [a for a in range(3) if a != axis]
     _, ukey, rows = _rows(slot, pos, vals, axis, k, p)
     rows = ndimage.gaussian_filter1d(rows, sigma, axis=1, mode="constant", truncate=truncate)[:, radius:radius + b]
-    ri, ci = np.nonzero(rows[:, :, 1])  # the occupied channel: non-zero wherever the mask's is
+    ri, ci = np.nonzero(rows[:, :, 0])  # rows hold one channel (the mask's or the occupancy's term)
     key = ukey[ri]
     out = np.empty((len(ri), 3), dtype=np.int64)
     out[:, axis] = ci + radius
@@ -396,15 +504,15 @@ def _blur_rows(slot, pos, vals, axis, k, *, sigma, truncate, p, b, radius):
 
 def _sums_at(slot, pos, vals, axis, k, p, t_slot, t_pos, w):
     """The last pass along ``axis``: the weighted sums ``w`` along it at the targets (tile slot,
-    position), as (num, den)."""
+    position), per channel (n_targets, channels)."""
     number, _, rows = _rows(slot, pos, vals, axis, k, p)
     i = number[_row_keys(t_slot, t_pos, axis, p)]
     got = i >= 0
     radius = len(w) // 2
     span = t_pos[got, axis][:, None] + np.arange(-radius, radius + 1)
-    sums = np.zeros((len(i), 2))
+    sums = np.zeros((len(i), vals.shape[1]))
     sums[got] = np.einsum("tdc,d->tc", rows[i[got][:, None], span], w)
-    return sums[:, 0], sums[:, 1]
+    return sums
 
 
 # ---------------------------------------------------------------------------------- dense grid (3d-dense, topdown)
