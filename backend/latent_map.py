@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import mmap
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 
 from .errors import LSMError
 from .labels import LabelSet, get_label_set
+from .pages import release
 
 # backend.products (torch, native kernels) is imported where a product is made, never at import time:
 # header reads (`lsm info`, backend.io.read_header) import this module and stay free of torch.
@@ -209,22 +209,12 @@ class LatentMap:
         return self._norms
 
     def release_pages(self) -> bool:
-        """Drop the pages of memory-mapped features from this process (``madvise(DONTNEED)``): they
-        stay in the page cache (shared with other readers) and come back on the next access as minor
-        faults, so a pass that is over (the norms) does not keep the whole matrix resident while the
-        next one (the fast path's coordinates, the post-processing) adds its own memory. Features
-        read into memory, and mappings not opened read-only, are left alone (False)."""
-        a = self.features
-        while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
-            a = getattr(a, "base", None)
-        # read-only maps only: DONTNEED on a copy-on-write mapping would throw away its private changes
-        if a is None or getattr(a, "mode", None) != "r" or not hasattr(mmap, "MADV_DONTNEED"):
-            return False
-        try:
-            a._mmap.madvise(mmap.MADV_DONTNEED)
-        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
-            return False
-        return True
+        """Drop the pages of memory-mapped features from this process (``madvise(DONTNEED)``,
+        backend/pages.py): they stay in the page cache (shared with other readers) and come back on
+        the next access as minor faults. The passes of backend/products.py already do this block by
+        block; this is for whatever read rows another way (a sample, a gather). Features read into
+        memory, and mappings not opened read-only, are left alone (False)."""
+        return release(self.features)
 
     @property
     def n_zero_features(self) -> int:

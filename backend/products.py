@@ -4,7 +4,9 @@
 (also read-only memory maps) and return float32. Row blocks are spread over one worker thread per
 core; float16 rows are converted to float32 in registers by small native kernels where a C compiler
 is available (see the section "Native kernels"), else in L2-sized buffers by torch. The right-hand
-side is never rounded to float16 and all sums are float32.
+side is never rounded to float16 and all sums are float32. Passes over read-only memory-mapped
+features drop each finished block's pages from the process (:data:`STREAM_RELEASE`, backend/pages.py):
+a pass holds about one block per worker of the matrix, not all of it.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 import torch
 
 from .errors import LSMError
+from .pages import releaser
 from .threads import single_thread_worker
 from .userdirs import private_dir, user_cache_dir
 
@@ -41,6 +44,17 @@ from .userdirs import private_dir, user_cache_dir
 DOT_BLOCK_BYTES = 1 << 20
 # Float32 features are multiplied in place (no conversion); blocks only balance the threads.
 DOT_BLOCK_BYTES_F32 = 4 << 20
+# Streaming release: every pass over read-only memory-mapped features drops each finished block's pages
+# from this process (backend/pages.py), so a pass holds about one block per worker, not the matrix; the
+# pages stay in the page cache and the next pass maps them again as minor faults (measured by
+# bench/release.py). False (LSM_RELEASE_PAGES=0) keeps them mapped: a little faster from the second
+# pass on, for a machine with memory to spare (bench/release.py compares both).
+STREAM_RELEASE = os.environ.get("LSM_RELEASE_PAGES", "1").strip().lower() not in ("0", "false", "no", "off")
+# The pages of a pass are dropped about this many bytes at a time (one madvise per run of blocks:
+# per 2 MB block the calls cost more, each one flushing the other workers' TLBs)
+RELEASE_BYTES = 64 << 20
+# dot_rows of a mapped matrix gathers the rows of one span of this many bytes of it at a time
+GATHER_SPAN_BYTES = 16 << 20
 
 log = logging.getLogger(__name__)
 
@@ -99,9 +113,34 @@ def _buffer(rows: int, d: int) -> torch.Tensor:
     return b
 
 
-def _run_blocks(n: int, rows: int, job) -> None:
+def _run_blocks(n: int, rows: int, job, *sources: np.ndarray) -> None:
     """``job(start, stop)`` over row blocks of ``rows``, spread over the workers (dynamically: a worker
-    whose core is busy with something else simply takes fewer blocks)."""
+    whose core is busy with something else simply takes fewer blocks). ``sources``: the (n, ...)
+    arrays the jobs read; those that are read-only memory maps have their pages dropped from this
+    process as the pass goes (:data:`STREAM_RELEASE`): a worker takes a run of consecutive blocks
+    (about :data:`RELEASE_BYTES` of the largest source, fewer for a small matrix) and drops the run's
+    pages in one call when it is done, so a pass holds about one run per worker."""
+    drops = [d for d in (releaser(a) for a in sources) if d is not None] if STREAM_RELEASE else []
+    if not drops:
+        _run_plain(n, rows, job)
+        return
+    row_bytes = max(a.strides[0] for a in sources if a.ndim and a.strides[0] > 0)
+    nblocks = -(-n // rows)
+    per_run = max(1, min(RELEASE_BYTES // max(1, row_bytes * rows), -(-nblocks // (8 * _pool()[1]))))
+
+    def run(s: int, e: int) -> None:
+        for b in range(s, e, rows):
+            job(b, min(e, b + rows))
+        for d in drops:  # one madvise per run, not per block: each call interrupts the other workers
+            d(s, e)      # (their TLBs are flushed)
+    try:
+        _run_plain(n, rows * per_run, run)
+    finally:
+        for d in drops:
+            d(0, n)  # the pages two runs shared
+
+
+def _run_plain(n: int, rows: int, job) -> None:
     nblocks = -(-n // rows)
     pool, nw = _pool()
     if pool is None or nblocks == 1:
@@ -186,7 +225,7 @@ def dot(features: np.ndarray, v: np.ndarray) -> np.ndarray:
             buf = _buffer(rows, d)[:e - s]
             buf.copy_(rows_of(s, e))
             mul(buf, vt, out=ot[s:e])
-    _run_blocks(n, rows, job)
+    _run_blocks(n, rows, job, features)
     return out
 
 
@@ -226,7 +265,7 @@ def _native_dot(nat: _Kernels, features: np.ndarray, v: np.ndarray, out: np.ndar
         def job(s: int, e: int) -> None:
             tmp = _buffer(1, d)  # held while the kernel writes into it
             mk(a, lda, pw, po, s, e, d, k, tmp.data_ptr())
-    _run_blocks(n, rows, job)
+    _run_blocks(n, rows, job, features)
     return out
 
 
@@ -252,8 +291,22 @@ def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarra
     out = np.empty((len(rows),) + v.shape[1:], np.float32)
     if out.size == 0:
         return out
-    sub = np.take(features, rows, axis=0)
-    return _native_dot(nat, sub, v, out)
+    drop = releaser(features) if STREAM_RELEASE else None
+    if drop is None:
+        return _native_dot(nat, np.take(features, rows, axis=0), v, out)
+    # a mapped matrix: the rows of one span of GATHER_SPAN_BYTES at a time, whose pages are dropped
+    # after (scattered rows map most of the matrix's pages otherwise: the kernel maps the pages
+    # around a fault too); each row's value is the same in any block (row-independent)
+    order = np.argsort(rows, kind="stable")
+    srt = rows[order]
+    span = max(1, GATHER_SPAN_BYTES // max(1, features.strides[0]))
+    cuts = np.searchsorted(srt, np.arange(int(srt[0]) // span * span, int(srt[-1]) + span, span))
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if b > a:
+            part = np.empty((b - a,) + v.shape[1:], np.float32)
+            out[order[a:b]] = _native_dot(nat, np.take(features, srt[a:b], axis=0), v, part)
+            drop(int(srt[a]), int(srt[b - 1]) + 1)
+    return out
 
 
 def dot_blocks(features: np.ndarray, v: np.ndarray, rows: int):
@@ -273,10 +326,12 @@ def dot_blocks(features: np.ndarray, v: np.ndarray, rows: int):
     return blocks()
 
 
-def parallel_blocks(n: int, rows: int, job) -> None:
+def parallel_blocks(n: int, rows: int, job, *sources: np.ndarray) -> None:
     """``job(start, stop)`` over row blocks of ``rows`` rows, spread over the product workers (each
-    runs torch single-threaded); for the chunked passes of backend/query/fastpath.py."""
-    _run_blocks(n, rows, job)
+    runs torch single-threaded); for the chunked passes of backend/query/fastpath.py. ``sources``:
+    the (n, ...) arrays the jobs read, whose pages are dropped block by block where they are
+    read-only memory maps (as in :func:`dot`)."""
+    _run_blocks(n, rows, job, *sources)
 
 
 def row_norms(features: np.ndarray) -> np.ndarray:
@@ -288,7 +343,7 @@ def row_norms(features: np.ndarray) -> np.ndarray:
         a, lda = features.ctypes.data, features.strides[0] // features.itemsize
         po = out.ctypes.data
         ss = nat.ss16 if features.dtype == np.float16 else nat.ss32
-        _run_blocks(n, _native_rows(features), lambda s, e: ss(a, lda, po, s, e, d))
+        _run_blocks(n, _native_rows(features), lambda s, e: ss(a, lda, po, s, e, d), features)
         return np.sqrt(out, out=out)
     ot = torch.from_numpy(out)
     rows_of = _torch_rows(features)
@@ -301,7 +356,7 @@ def row_norms(features: np.ndarray) -> np.ndarray:
             buf = _buffer(rows, d)[:e - s]
             buf.copy_(rows_of(s, e))
             torch.linalg.vector_norm(buf, dim=1, out=ot[s:e])
-    _run_blocks(n, rows, job)
+    _run_blocks(n, rows, job, features)
     return out
 
 
@@ -495,7 +550,7 @@ def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int |
         pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC)
         mm(a, lda, pw, kp, po, s, e, d, k, None if buf is None else buf.data_ptr(), rb, pad.data_ptr())
 
-    _run_blocks(n, rows or _native_rows(features), job)
+    _run_blocks(n, rows or _native_rows(features), job, features)
     return out
 
 

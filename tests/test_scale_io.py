@@ -186,12 +186,16 @@ def _rss_file() -> int:
 
 
 def test_release_pages_drops_the_mapped_features_and_keeps_their_values(tmp_path):
-    """`lsm query` drops the features' pages after the norms pass (LatentMap.release_pages): the
-    process no longer holds them, the next access reads the same values; an in-memory map is left alone."""
+    """LatentMap.release_pages drops the features' pages that a read outside the product passes
+    mapped (here every row): the process no longer holds them, the next access reads the same
+    values; an in-memory map is left alone."""
     p, m0 = _big_features_map(tmp_path)
     m = read_map(p, mmap=True)
-    norms = m.norms.copy()  # touches every feature page
+    norms = m.norms.copy()
+    before = _rss_file()
+    assert float(np.asarray(m.features).sum(dtype=np.float64)) == pytest.approx(float(m0.features.sum(dtype=np.float64)))
     held = _rss_file()
+    assert held - before > 0.8 * m.features.nbytes, (before, held)
     assert m.release_pages()
     assert held - _rss_file() > 0.8 * m.features.nbytes, (held, _rss_file())
     assert np.array_equal(np.asarray(m.features), m0.features)
@@ -199,3 +203,79 @@ def test_release_pages_drops_the_mapped_features_and_keeps_their_values(tmp_path
 
     assert np.array_equal(row_norms(m.features), norms)
     assert not read_map(p).release_pages()
+
+
+def _peak_rss_file_during(fn) -> tuple[int, int, object]:
+    """(peak RssFile sampled every ~0.5 ms while ``fn()`` runs, RssFile after it, its result)."""
+    import threading
+    import time
+
+    peak, stop = [_rss_file()], threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak[0] = max(peak[0], _rss_file())
+            time.sleep(0.0005)
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    try:
+        out = fn()
+    finally:
+        stop.set()
+        t.join()
+    return max(peak[0], _rss_file()), _rss_file(), out
+
+
+@pytest.fixture(scope="module")
+def mapped_200mb(tmp_path_factory):
+    """A 200 MB float16 map (100k x 1024) written in blocks, and its features in memory."""
+    n, d = 100_000, 1024
+    rng = np.random.default_rng(3)
+    idx = np.stack(np.unravel_index(rng.choice(100 ** 3, n, replace=False), (100,) * 3), 1)
+    blocks = [rng.standard_normal((10_000, d), dtype=np.float32).astype(np.float16) for _ in range(n // 10_000)]
+    p = write_map_chunks(tmp_path_factory.mktemp("big200") / "m.lsm.h5", indices=idx, features=iter(blocks),
+                         dim=d, dtype=np.float16, cell_size=0.05, meta=MapMeta(method="test", encoder="minilm"))
+    return p, np.concatenate(blocks)
+
+
+@pytest.mark.parametrize("what", ["norms", "dot", "dot K=5", "gemm K=40", "dot_rows", "dot_blocks"])
+def test_streamed_passes_keep_one_block_of_a_mapped_matrix_and_its_values(mapped_200mb, monkeypatch, what):
+    """The product passes over a read-only mapped matrix drop each block's pages when it is done
+    (backend/pages.py): during the pass the process holds far less than the matrix (here < 1/4 of
+    200 MB; without the release it holds all of it, which the same measurement shows), after it
+    nothing of it, and the values are those of the in-memory matrix, bit for bit."""
+    from backend import products
+
+    p, feats = mapped_200mb
+    m = read_map(p, mmap=True)
+    f = m.features
+    assert isinstance(f, np.memmap) and f.nbytes == 200 * 1024 * 100_000 // 100
+    rng = np.random.default_rng(0)
+    k = {"norms": 0, "dot": 1, "dot K=5": 5, "gemm K=40": 40, "dot_rows": 3, "dot_blocks": 3}[what]
+    v = rng.standard_normal((f.shape[1], k) if k > 1 else f.shape[1]).astype(np.float32)
+    rows = np.sort(rng.choice(len(f), 30_000, replace=False))
+
+    def run(a):
+        if what == "norms":
+            return products.row_norms(a)
+        if what == "dot_rows":
+            return products.dot_rows(a, v, rows)
+        if what == "dot_blocks":
+            return np.concatenate([b for _, _, b in products.dot_blocks(a, v, 1 << 14)])
+        return products.dot(a, v)
+
+    expected = run(feats)
+    m.release_pages()
+    base = _rss_file()
+    peak, after, got = _peak_rss_file_during(lambda: run(f))
+    assert np.array_equal(got, expected)
+    assert peak - base < f.nbytes / 4, (what, base, peak)
+    assert after - base < f.nbytes / 50, (what, base, after)
+    # the same pass without the streaming release holds the matrix: the measurement can fail
+    monkeypatch.setattr(products, "STREAM_RELEASE", False)
+    m.release_pages()
+    base = _rss_file()
+    _, after, got = _peak_rss_file_during(lambda: run(f))
+    assert np.array_equal(got, expected)
+    assert after - base > (0.5 if what == "dot_rows" else 0.9) * f.nbytes, (what, base, after)
+    m.release_pages()

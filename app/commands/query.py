@@ -49,8 +49,8 @@ def run(args) -> int:
         check_target(out, field="--out", probe=True)  # a bad output path fails before the work, not after it
     m = load_map(probe(args.map), mmap=True)  # features mapped from the file: no copy, pages shared with the cache
     enc = resolve_encoder(m, args.encoder, force=args.force_encoder)
-    m.norms  # one pass over every feature (and its check); then its pages need not stay in this process:
-    m.release_pages()  # the query's own pass and memory come on top of one map's pages, not of two
+    m.norms  # one pass over every feature (and its check), which drops the pages it read as it goes
+    # (backend/pages.py): the query's passes and memory come on top of a block of the map, not of the map
     res = query.run(m, params, enc, force_encoder=args.force_encoder)
     if tp.mode == "labels" and m.labels is None:
         raise LSMError("the map has no ground-truth labels", path=args.map, field="--gt")

@@ -4,7 +4,6 @@ executors of :mod:`backend.evaluation.executors` (which run them locally or as R
 
 from __future__ import annotations
 
-import mmap
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
@@ -34,21 +33,13 @@ def _encoders(maps: Sequence[LatentMap], encoder, force: bool) -> list:
 
 
 def release_pages(m: LatentMap) -> None:
-    """Drop the pages of a memory-mapped feature matrix from this process (``madvise(DONTNEED)``):
-    they stay in the page cache, shared with any other reader (the dashboard's server), and come
-    back on the next access as minor faults. A run touches every feature of a map in a stage, so
-    without this every map it has seen would count in its resident memory until the end; with it,
-    about one map per thread does. Arrays read into memory, and maps not opened read-only, are left
-    alone."""
-    a = m.features
-    while a is not None and not isinstance(getattr(a, "_mmap", None), mmap.mmap):
-        a = getattr(a, "base", None)
-    # read-only maps only: DONTNEED on a copy-on-write mapping would throw away its private changes
-    if a is not None and getattr(a, "mode", None) == "r" and hasattr(mmap, "MADV_DONTNEED"):
-        try:
-            a._mmap.madvise(mmap.MADV_DONTNEED)
-        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
-            pass
+    """Drop the pages of a memory-mapped feature matrix from this process (``madvise(DONTNEED)``,
+    :meth:`LatentMap.release_pages`): they stay in the page cache, shared with any other reader (the
+    dashboard's server), and come back on the next access as minor faults. The product passes
+    already drop theirs block by block; this drops what other reads (samples of rows) left, so
+    every map a run has seen does not count in its resident memory until the end. Arrays read
+    into memory, and maps not opened read-only, are left alone."""
+    m.release_pages()
 
 
 def _releasing(progress: Progress, maps: Sequence[LatentMap]) -> Progress:
