@@ -250,3 +250,74 @@ def test_segmentation_cache_uses_the_fast_path(tmp_path, monkeypatch):
     assert np.array_equal(cache.predicted(m, enc), full.predicted)
     assert np.array_equal(fast.mask, full.mask)
     assert np.array_equal(fast.scores, full.scores)
+
+
+def test_a_built_basis_is_used_from_its_cache_file_with_the_same_values(tmp_path, monkeypatch):
+    """Once stored, the coordinates and bounds of a built basis are the cache file's read-only mapping
+    (pages that every pass drops as it goes, not memory of the process), equal bit for bit to a basis
+    built in memory; the masks stay those of the full product."""
+    from backend.pages import releaser
+
+    f, vec, lab = _low_rank(np.float16, seed=8)
+    enc = _table(tmp_path, vec)
+    path = write_map(_map(f, lab), tmp_path / "m.lsm.h5")
+    m = read_map(path, mmap=True)
+    b = fastpath.basis(m)
+    assert b.source == "built"
+    assert isinstance(b.coords, np.memmap) and releaser(b.coords) is not None and releaser(b.bounds) is not None
+    ref = fastpath.basis(read_map(path), use_cache=False)
+    assert ref.source == "memory" and releaser(ref.coords) is None
+    assert np.array_equal(b.B, ref.B) and np.array_equal(b.coords, ref.coords) and np.array_equal(b.bounds, ref.bounds)
+    for q in QUERIES[:4]:
+        fast, full, st = _both(m, q, enc, monkeypatch)
+        assert st.rows == m.n and st.basis == "built", q
+        assert np.array_equal(fast.mask, full.mask), q
+
+
+def test_the_checksum_read_in_pieces_is_the_one_of_the_whole_array():
+    """_checksum reads the cache in 64 MiB pieces (dropping each one's pages): the same block sums,
+    CRC and total as in one go, for an array of 2 pieces and an odd tail."""
+    import zlib
+
+    a = np.random.default_rng(9).integers(0, 2 ** 32, (64 << 20) // 4 + 12345, dtype=np.uint32).view(np.float32)
+    flat = a.view(np.uint32)
+    even = flat[:len(flat) // 2 * 2].view(np.uint64)
+    sums = np.add.reduceat(even, np.arange(0, len(even), 1 << 17))
+    tail = int(flat[-1])
+    one_go = f"{zlib.crc32(sums.tobytes()):08x}-{int(sums.sum(dtype=np.uint64)):016x}-{tail:08x}-{len(flat)}"
+    assert fastpath._checksum(a) == one_go
+    b = a.copy()
+    b[len(b) // 3] = np.float32(1.5) if b[len(b) // 3] != np.float32(1.5) else np.float32(2.5)
+    assert fastpath._checksum(b) != one_go
+
+
+def test_suspended_runs_the_full_product_and_makes_no_basis(tmp_path, monkeypatch):
+    """fastpath.suspended() (the queryability stage of `lsm eval`, whose summaries need every query's
+    full scores anyway): no fast path in that thread, no basis made, the same rows as with it."""
+    import threading
+
+    from backend.evaluation.options import Query, make_options
+    from backend.evaluation.queryability import query_rows
+
+    f, vec, lab = _low_rank(np.float32, seed=10)
+    enc = _table(tmp_path, vec)
+    m = _map(f, lab)
+    with fastpath.suspended():
+        assert not fastpath.applies(m)
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(fastpath.applies(m)))
+        t.start()
+        t.join()
+        assert seen == [True]  # another thread is not affected
+    assert fastpath.applies(m)
+    ls = m.label_set
+    qs = (Query("sofa", (ls.find("sofa"),)), Query("chair", (ls.find("chair"),)))
+    opts = make_options(modes=("threshold", "vlmaps", "segmentation"))
+    rows = query_rows(m, "m", qs, enc, opts, False)
+    assert m._fastpath is None and not any(t.name == "lsm-fastpath-basis" for t in threading.enumerate())
+    fastpath.basis(m)  # with a basis, the fast path gives the same rows
+    from backend.evaluation import queryability
+
+    fast_rows = queryability._query_rows(m, "m", qs, enc, opts, False, None)
+    assert fastpath.last_stats().rows == m.n and fastpath.last_stats().rank > 0
+    assert fast_rows == rows

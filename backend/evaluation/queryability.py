@@ -15,6 +15,7 @@ from ..metrics import aggregate_by, threshold_free
 from ..metrics.queryability import confusion_counts, ratios
 from ..progress import Progress, tick
 from ..query import QueryResult, SegmentationCache, get_mode, run, truth_mask
+from ..query.fastpath import suspended as fastpath_suspended
 from .options import EvalOptions, Query
 
 SCORES_MODE = "threshold"  # the threshold-free summaries (§3.3) are of this mode's cosine scores
@@ -22,7 +23,17 @@ SCORES_MODE = "threshold"  # the threshold-free summaries (§3.3) are of this mo
 
 def query_rows(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
                progress: Progress = None) -> list[dict]:
-    """Queryability rows of one map at its own cell size, every mode and query."""
+    """Queryability rows of one map at its own cell size, every mode and query.
+
+    Without the fast path (docs/methods.md §2.5): every query's threshold-free summary needs its full
+    scores (one full product), so the low-rank basis (one more pass to build, N x 64 float32 of
+    coordinates: 0.64 GB for 2.5M voxels) would only add memory; the masks are the same."""
+    with fastpath_suspended():
+        return _query_rows(m, name, queries, enc, opts, force, progress)
+
+
+def _query_rows(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOptions, force: bool,
+                progress: Progress) -> list[dict]:
     cache = SegmentationCache(max_entries=1)
     texts = [q.text for q in queries]
     for mode in opts.modes:  # per-map work shared by the queries (segmentation: one segmentation of the map)

@@ -39,6 +39,7 @@ import os
 import threading
 import warnings
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -50,6 +51,7 @@ from .. import products
 from ..errors import LSMError
 from ..io.atomic import atomic_path
 from ..latent_map import LatentMap
+from ..pages import release as release_pages, releaser
 from ..userdirs import private_dir, user_cache_dir
 
 log = logging.getLogger(__name__)
@@ -109,6 +111,20 @@ class Stats:
 
 _STATS = threading.local()
 _BUILD_LOCK = threading.Lock()
+_SUSPENDED = threading.local()
+
+
+@contextmanager
+def suspended():
+    """Within this block (in this thread), :func:`applies` is False: masks come from the full product
+    and no basis is made. For callers that compute every query's full scores anyway (the
+    queryability stage of `lsm eval`): there the basis, its build and its coordinates are pure cost."""
+    depth = getattr(_SUSPENDED, "depth", 0)
+    _SUSPENDED.depth = depth + 1
+    try:
+        yield
+    finally:
+        _SUSPENDED.depth = depth
 
 
 def last_stats() -> Stats:
@@ -120,10 +136,10 @@ def last_stats() -> Stats:
 def applies(m: LatentMap, columns: int = 1) -> bool:
     """Whether masks of ``m`` with ``columns`` query vectors go through the fast path: the product of
     ``m`` is row-independent (the native kernels, :func:`backend.products.row_independent`), D > MAX_RANK,
-    and the map has at least MIN_VALUES feature values. ``LSM_FASTPATH=0`` switches it off,
-    ``LSM_FASTPATH=always`` drops the size condition (tests, benchmarks)."""
+    and the map has at least MIN_VALUES feature values. ``LSM_FASTPATH=0`` switches it off (so does
+    :func:`suspended`, in its thread), ``LSM_FASTPATH=always`` drops the size condition (tests, benchmarks)."""
     mode = os.environ.get("LSM_FASTPATH", "1").strip().lower()
-    if mode in ("0", "false", "no", "off"):
+    if mode in ("0", "false", "no", "off") or getattr(_SUSPENDED, "depth", 0):
         return False
     if m.dim <= MAX_RANK or (m.features.size < MIN_VALUES and mode != "always"):
         return False
@@ -195,6 +211,7 @@ def _build(m: LatentMap) -> Basis:
     rng = np.random.default_rng(SEED)
     rows = np.sort(rng.choice(n, size=min(n, SAMPLE_ROWS), replace=False))
     xs = np.asarray(f[rows], dtype=np.float64)
+    release_pages(f)  # scattered rows map most pages of the matrix (with the pages around each fault)
     w, v = np.linalg.eigh(xs.T @ xs)
     w, v = np.maximum(w[::-1], 0), v[:, ::-1]
     total = float(w.sum()) or 1.0
@@ -255,11 +272,21 @@ def _name(key: dict) -> str:
 
 def _checksum(a: np.ndarray) -> str:
     """A fast checksum of a float32 array: the wrapping sum of its 64-bit words per 1 MiB block,
-    and the CRC-32 of those sums (any changed word changes its block's sum; the CRC orders blocks)."""
+    and the CRC-32 of those sums (any changed word changes its block's sum; the CRC orders blocks).
+    Read in 64 MiB pieces whose pages are dropped after each, where ``a`` is a read-only memory map
+    (the cache file: checking it need not leave it resident)."""
     flat = a.reshape(-1).view(np.uint32)
     even = flat[:len(flat) // 2 * 2].view(np.uint64)
     step = 1 << 17
-    sums = (np.add.reduceat(even, np.arange(0, len(even), step)) if len(even) else np.zeros(0, np.uint64))
+    piece = 64 * step  # a whole number of blocks: the same block sums as in one go
+    drop = releaser(even)
+    parts = []
+    for s in range(0, len(even), piece):
+        e = min(len(even), s + piece)
+        parts.append(np.add.reduceat(even[s:e], np.arange(0, e - s, step)))
+        if drop is not None:
+            drop(s, e)
+    sums = np.concatenate(parts) if parts else np.zeros(0, np.uint64)
     tail = int(flat[-1]) if len(flat) % 2 else 0
     return f"{zlib.crc32(sums.tobytes()):08x}-{int(sums.sum(dtype=np.uint64)):016x}-{tail:08x}-{len(flat)}"
 
@@ -269,22 +296,32 @@ def _layout(n: int, d: int, k: int) -> tuple[int, int, int]:
 
 
 def _store(b: Basis, key: dict) -> None:
+    """Write ``b`` to the cache (B, coordinates and bounds as one flat float32 .npy, then the .json
+    that commits it) and make ``b`` use the file's mapping from then on: the coordinates (0.64 GB for
+    2.5M voxels at rank 64) are then pages of the page cache that every pass drops as it goes, not
+    memory of this process."""
     folder = private_dir(_cache_dir(), create=True, field="fast-path cache")
     n, k = b.coords.shape
     d = b.B.shape[0]
     i1, i2, total = _layout(n, d, k)
     name = _name(key)
+    rows = max(1, (16 << 20) // (4 * k))
     with atomic_path(folder / f"{name}.npy", suffix=".npy", field="fast-path cache") as tmp:
-        flat = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(total,))
-        flat[:i1] = b.B.reshape(-1)
-        flat[i1:i2] = b.coords.reshape(-1)
-        flat[i2:] = b.bounds.reshape(-1)
-        flat.flush()
+        with open(tmp, "wb") as fh:  # plain writes: the file's pages go to the page cache, not to this process
+            np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype(np.float32).str, "fortran_order": False,
+                                                     "shape": (total,)})
+            fh.write(np.ascontiguousarray(b.B, np.float32).tobytes())
+            for a in (b.coords, b.bounds):
+                for s in range(0, n, rows):
+                    fh.write(np.ascontiguousarray(a[s:s + rows], np.float32).tobytes())
+        flat = np.load(tmp, mmap_mode="r", allow_pickle=False)
         check = _checksum(flat)
         del flat
     meta = dict(key=key, k=k, checksum=check)
     with atomic_path(folder / f"{name}.json", field="fast-path cache") as tmp:  # written last: the commit
         tmp.write_text(json.dumps(meta))
+    flat = np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+    b.coords, b.bounds = flat[i1:i2].reshape(n, k), flat[i2:].reshape(n, 3)
     b.source = "built"
     _forget_older(folder, name)
 
@@ -404,7 +441,7 @@ def _decide(m: LatentMap, v: np.ndarray, certain: Callable, exact: Callable, out
         _STATS.value = Stats(m.n, m.n, k, b.rank, b.source + ", full product (pilot)")
         return out
     parts.clear()
-    products.parallel_blocks(m.n, rows_per, job)
+    products.parallel_blocks(m.n, rows_per, job, b.coords, b.bounds)  # cached ones: their pages dropped per block
     rows = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
     if len(rows) > RECHECK_FULL * m.n:  # gathering that many scattered rows costs more than one pass
         _full(m, v, exact, out, rows)
