@@ -372,3 +372,39 @@ def test_topdown_without_padding_is_scipy_on_the_cropped_box():
     padded = postprocess(m, mask, PostProcess(where="topdown"))
     border = idx[:, 0] == 0
     assert padded[border & mask].sum() > got[border & mask].sum()
+
+
+def test_kept_structures_give_the_same_masks_whatever_came_before():
+    """The voxel graph, tile cuts and occupancy blur kept on a map (made by the first query, or by
+    prepare_postprocess as the dashboard does at load) give every later query, with other masks
+    and other sizes, from several threads at once, what a fresh map gives."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from backend.query import prepare_postprocess
+
+    rng = np.random.default_rng(11)
+    occ = rng.random((40, 36, 14)) < 0.3
+    occ[:, :, 0] = True
+    idx = np.argwhere(occ)
+    cell = 0.02
+    masks = [rng.random(len(idx)) < f for f in (0.05, 0.3, 0.7)] + [occ[tuple(idx.T)] & (idx[:, 2] == 0)]
+    pps = [PostProcess(), PostProcess(sigma_m=0.06), PostProcess(threshold=False, closing_m=0.04)]
+    jobs = [(mk, pp) for mk in masks for pp in pps]
+    fresh = [postprocess(_map(idx, cell), mk, pp) for mk, pp in jobs]
+    m = _map(idx, cell)
+    prepare_postprocess(m, PostProcess())
+    g = _graph(m)
+    (den, done), = g._occ.values()
+    assert done.all() and (den[done[g.tiles(PostProcess().in_cells(cell).radius).own]] > 0).all()
+    with ThreadPoolExecutor(4) as ex:
+        for _ in range(2):
+            got = list(ex.map(lambda j: postprocess(m, *j), jobs))
+            assert all(np.array_equal(a, b) for a, b in zip(got, fresh))
+    # and the fresh results are the dense reference's
+    assert np.array_equal(_dense(occ, idx, fresh[4]), dense_reference(occ, _dense(occ, idx, masks[1]), pps[1], cell))
+
+
+def _dense(occ: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = np.zeros(occ.shape, bool)
+    out[tuple(idx[mask].T)] = True
+    return out

@@ -34,7 +34,7 @@ from backend.io import MapHeader, find_maps, read_header, read_map
 from backend.io.probe import probe
 from backend.labels import get_label_set
 from backend.latent_map import LatentMap
-from backend.query import SegmentationCache
+from backend.query import PostProcess, SegmentationCache, prepare_postprocess
 
 MAP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -254,7 +254,8 @@ class MapCatalogue:
             self.encoders.start(enc_id)
 
     def warm(self, map_id: str | None = None) -> None:
-        """Read the first map and prepare what its first queries need (label embeddings, segmentation).
+        """Read the first map and prepare what its first queries need (label embeddings, segmentation,
+        the post-processing's voxel graph and occupancy blur).
 
         Without ``map_id``: the first map whose data can be read (one that cannot is listed in
         ``load_errors`` and is no longer the map new sessions show)."""
@@ -270,6 +271,7 @@ class MapCatalogue:
                 enc = self.encoder_for(m)
                 self.label_embeddings(m, enc, "none")
                 self.segmentation.predicted(m, enc, "none")
+                prepare_postprocess(m, PostProcess())  # the default vlmaps post-processing's voxel structures
             except Exception as e:  # noqa: BLE001 - reported via /api/status
                 self._warm_error(mid, e)
             return

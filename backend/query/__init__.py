@@ -20,6 +20,7 @@ from .modes import run, run_query
 from .options import OPTIONS, TRUTH_OPTIONS, Option, option
 from .params import DEFAULT_MODE, PostProcess, QueryParams, query_schema
 from .postprocess import postprocess
+from .postprocess import prepare as prepare_postprocess
 from .registry import QueryMode, QueryResult, Scored, get_mode, mode_names, modes, register_mode, unregister_mode
 from .segmentation import SegmentationCache, label_candidates, segment
 from .truth import Truth, TruthParams, default_truth, resolve_truth, truth_mask
@@ -36,5 +37,5 @@ def __getattr__(name: str):
 __all__ = ["DEFAULT_MODE", "DEFAULT_RELEVANCY_NEGATIVES", "MODES", "OPTIONS", "TRUTH_OPTIONS", "Option",
            "PostProcess", "QueryMode", "QueryParams", "QueryResult", "Scored", "SegmentationCache", "Truth",
            "TruthParams", "default_truth", "get_mode", "label_candidates", "mode_names", "modes", "option",
-           "postprocess", "query_schema", "register_mode", "resolve_truth", "run", "run_query", "segment",
+           "postprocess", "prepare_postprocess", "query_schema", "register_mode", "resolve_truth", "run", "run_query", "segment",
            "truth_mask", "unregister_mode"]

@@ -175,9 +175,11 @@ class _Graph:
     def __init__(self, m: LatentMap):
         keys, order, off, shape = m._index  # sorted keys of the map's box, and their rows
         self.order = order
-        loc = m.indices[order].astype(np.int64) - (off - 1)
         dims = np.asarray(shape, dtype=np.int64) + 2
         _check_box(dims)
+        loc = m.indices[order].astype(np.int64) - (off - 1)
+        if dims.max() < 2 ** 31:
+            loc = loc.astype(np.int32)  # half the memory; keys are made in int64
         self.loc = loc  # coordinates >= 1, sorted by key (C order: the same order as the map's keys)
         keys = _linear(loc, dims)
         n = len(keys)
@@ -229,23 +231,43 @@ class _Graph:
         part = active & ~full
         if not part.any():
             return r
-        key = (float(sigma), int(radius), float(truncate))
-        with self._lock:  # one query fills the occupancy term of tiles no query has reached yet
-            occ = self._occ.get(key)
-            if occ is None:
-                occ = self._occ[key] = (np.zeros(n), np.zeros(t.k, dtype=bool))
-                while len(self._occ) > self._KEEP:
-                    self._occ.pop(next(iter(self._occ)))
-            den, done = occ
-            need = part & ~done
-            if need.any():
-                t.sums(need, None, w, sigma, truncate, den)
-                done |= need
+        den = self.occupancy(sigma, radius, truncate, part)
         num = np.zeros(n)
         t.sums(part, x, w, sigma, truncate, num)
         sel = part[t.own]
         r[sel] = num[sel] / den[sel]  # den >= w[radius]^3 > 0: a voxel is its own source
         return r
+
+
+    def occupancy(self, sigma: float, radius: int, truncate: float, tiles: np.ndarray | None = None) -> np.ndarray:
+        """G*O at every voxel (sorted order) of the ``tiles`` (bool per tile of :meth:`tiles`;
+        None: all), made for the tiles no query has reached yet (one query at a time fills them)."""
+        t = self.tiles(radius)
+        key = (float(sigma), int(radius), float(truncate))
+        with self._lock:
+            occ = self._occ.get(key)
+            if occ is None:
+                occ = self._occ[key] = (np.zeros(len(self.order)), np.zeros(t.k, dtype=bool))
+                while len(self._occ) > self._KEEP:
+                    self._occ.pop(next(iter(self._occ)))
+            den, done = occ
+            need = ~done if tiles is None else tiles & ~done
+            if need.any():
+                t.sums(need, None, _weights(sigma, radius), sigma, truncate, den)
+                done |= need
+        return den
+
+
+def prepare(m: LatentMap, pp: PostProcess) -> None:
+    """Make what ``pp`` on ``m`` needs whatever the mask (the voxel graph, the tile cut and the
+    occupancy term of the blur), so that the first query does not wait for it: the dashboard calls
+    this when a map has loaded. A no-op unless ``pp`` runs in ``3d``."""
+    if not pp.active or pp.where != "3d":
+        return
+    st = pp.in_cells(m.cell_size)
+    g = _graph(m)
+    if st.sigma > 0 and st.radius > 0:
+        g.occupancy(st.sigma, st.radius, pp.truncate)
 
 
 def _weights(sigma: float, radius: int) -> np.ndarray:
