@@ -188,12 +188,13 @@ TIMING_HOOKS = """(() => {
       super(...a);
       this.addEventListener("message", (e) => {
         const d = e.data;
-        let n = 0, pts = 0;
+        let n = 0, pts = 0, cols = 0;
         for (const m of (d && d.messages) || []) {
           n += size(m, 3);
           if (m.type === "PointCloudMessage" && m.props && m.props.points) pts += m.props.points.length / 3;
+          if (m.type === "SceneNodeUpdateMessage" && m.updates && m.updates.colors) cols += m.updates.colors.length / 3;
         }
-        window.__lsmFrames.push([Date.now(), n, pts]);
+        window.__lsmFrames.push([Date.now(), n, pts, cols]);
       });
     }
   };
@@ -230,8 +231,12 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
     ``encoder``: as ``lsm serve --encoder`` (e.g. ``table:/tmp/scale/scale-table-512.npz``). Returns
     ``first_picture_s`` (page opened -> more than 2,000 voxel pixels in the view), ``first_bytes``
     (websocket bytes the browser had received by then), ``query_server_ms`` (the route's own time),
-    ``colours_after_answer_ms`` (the last websocket frame of the burst that follows the query,
+    ``colours_after_answer_ms`` (the frame that recolours the points drawn when the query was asked,
     minus the moment the page got the query's HTTP answer: negative when the colours came first),
+    ``burst_after_answer_ms`` (the same for the last frame of the burst that follows the query: the
+    points a query adds, its matches beyond the overview or a new overview), ``first_frame_s`` (page
+    opened -> the viewer's first websocket frame), ``points_arrived_s`` (-> the last frame with points
+    before the first picture),
     ``orange_after_answer_s`` (answer -> orange on screen; screenshots of a software-WebGL view
     are slow, so this is an upper bound), ``shown`` / ``total`` (voxels drawn / in the map) and the
     load average. Frames and answers are timed in the browser by :data:`TIMING_HOOKS` (the page's
@@ -259,9 +264,10 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 ctx.add_init_script(TIMING_HOOKS)
                 pg = ctx.new_page()
 
-                def viewer_frames() -> list[tuple[float, int, int]]:  # (s on time.time's clock, bytes, points)
+                def viewer_frames() -> list[tuple[float, int, int, int]]:
+                    """(s on time.time's clock, bytes, points sent, points recoloured) of each viewer frame."""
                     fr = next((f for f in pg.frames if "/viewer/" in f.url), None)
-                    return [(t / 1e3, n, k) for t, n, k in (fr.evaluate("window.__lsmFrames || []") if fr else [])]
+                    return [(t / 1e3, n, k, c) for t, n, k, c in (fr.evaluate("window.__lsmFrames || []") if fr else [])]
 
                 t0 = time.time()
                 pg.goto(dash.url)
@@ -275,17 +281,20 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                                             '{ display: none !important; }')
                 while True:
                     ts = time.time()
+                    # voxels: only once point clouds reached the viewer (before, viser's own page can pass)
+                    arrived = any(k for _, _, k, _ in viewer_frames())
                     img = _view_pixels(pg)
-                    if (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
+                    if arrived and (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
                         break
                     assert time.time() - t0 < timeout, "no picture"
                     time.sleep(0.2)
                 out["first_picture_s"] = time.time() - t0
                 out["first_picture_shot_s"] = time.time() - ts  # the last screenshot took this long
                 frames = viewer_frames()
-                out["first_bytes"] = sum(n for _, n, _ in frames)
-                out["first_points"] = sum(k for _, _, k in frames)
-                big = [f for f, _, k in frames if k]  # the messages with the points
+                out["first_bytes"] = sum(n for _, n, _, _ in frames)
+                out["first_points"] = sum(k for _, _, k, _ in frames)
+                big = [f for f, _, k, _ in frames if k]  # the messages with the points
+                out["first_frame_s"] = (frames[0][0] - t0) if frames else None  # the viewer's socket is up
                 out["points_arrived_s"] = (big[-1] - t0) if big else None
                 out["api_ms"] = {e["name"].split("/api/")[-1]: round(e["end"]) for e in pg.evaluate(
                     "performance.getEntriesByType('resource').filter(e => e.name.includes('/api/'))"
@@ -305,14 +314,21 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 out["query_server_ms"] = (lq or {}).get("total")
                 while True:  # the burst of frames after the request: over once the socket is quiet for 1 s
                     frames = viewer_frames()
-                    ts = [f for f, _, _ in frames if f > t_req]
+                    ts = [f for f, _, _, _ in frames if f > t_req]
                     if ts and time.time() - ts[-1] > 1.0:
                         break
                     assert time.time() - t_req < timeout, "no frames after the query"
                     time.sleep(0.1)
-                out["colours_after_answer_ms"] = (ts[-1] - t_ans) * 1e3
-                out["query_bytes"] = sum(n for f, n, _ in frames if f > t_req)
-                out["query_points"] = sum(k for f, _, k in frames if f > t_req)  # point clouds (re)sent
+                after = [fr for fr in frames if fr[0] > t_req]
+                # the colours of the points drawn when the query was asked: the last frame recolouring them
+                # (the server sends them first, on their own); new points (matches beyond the overview, a
+                # new overview) may follow: the burst's last frame
+                recol = [f for f, _, _, c in after if c]
+                out["colours_after_answer_ms"] = ((recol[-1] if recol else ts[-1]) - t_ans) * 1e3
+                out["burst_after_answer_ms"] = (ts[-1] - t_ans) * 1e3
+                out["query_bytes"] = sum(n for _, n, _, _ in after)
+                out["query_points"] = sum(k for _, _, k, _ in after)  # point clouds (re)sent
+                out["query_recoloured"] = sum(c for _, _, _, c in after)
                 orange = np.array([255, 127, 14])
                 while True:
                     ts = time.time()
@@ -331,8 +347,9 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
     finally:
         dash.stop()
     out["load_after"] = os.getloadavg()
-    log(f"  query: server {out['query_server_ms']} ms; colours {out['colours_after_answer_ms']:.0f} ms after the "
-        f"answer ({out['query_bytes'] / 1e6:.2f} MB); orange on screen {out['orange_after_answer_s']:.1f} s after it; "
+    log(f"  query: server {out['query_server_ms']} ms; colours of the drawn points {out['colours_after_answer_ms']:.0f} ms "
+        f"after the answer, the burst's last frame (new points) {out['burst_after_answer_ms']:.0f} ms "
+        f"({out['query_bytes'] / 1e6:.2f} MB, {out['query_points']:,} points sent, {out['query_recoloured']:,} recoloured); orange on screen {out['orange_after_answer_s']:.1f} s after it; "
         f"drawn {out.get('shown')} of {out.get('total')}; load {out['load_before']} -> {out['load_after']}")
     return out
 

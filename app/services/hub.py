@@ -21,7 +21,7 @@ from backend.errors import LSMError
 from backend.jsonsafe import clean
 from backend.query import QueryParams
 
-from app.viewer import CameraPose, GeometryCache, Scene, Viewer
+from app.viewer import CameraPose, GeometryCache, Scene, Viewer, background_thread
 
 from .eval_panels import EvalPanels
 from .jobs import EventBus, Job
@@ -88,18 +88,32 @@ class Services:
     def start_background(self) -> None:
         """Load the encoders and the first map without blocking start-up; start the session janitor."""
         self.catalogue.start_encoders()
-        threading.Thread(target=self.catalogue.warm, daemon=True, name="lsm-warm").start()
+        threading.Thread(target=self._warm, daemon=True, name="lsm-warm").start()
         if self.viewer is not None:
             threading.Thread(target=self._prepare_view, daemon=True, name="lsm-view-warm").start()
         if self._janitor is None:
             self._janitor = threading.Thread(target=self._sweep_loop, daemon=True, name="lsm-sessions")
             self._janitor.start()
 
+    def _warm(self) -> None:
+        """Read the first map at full priority (everything waits for it), then warm what its first queries
+        need (label embeddings, the segmentation prediction: seconds of CPU on a large map) as background
+        work, which leaves the CPU to a first picture being drawn meanwhile."""
+        try:
+            self.catalogue.get(self.catalogue.first_id)
+        except Exception:  # noqa: BLE001 - catalogue.warm reports it and moves on to the next map
+            pass
+        background_thread()
+        self.catalogue.warm()
+
     def _prepare_view(self) -> None:
         """The first map's 3D view made ready as soon as the map is read (the warm-up reads it; this waits
         for that read): the first picture of a new tab then waits for no numpy (Viewer.prepare)."""
         try:
-            self.viewer.prepare(self.catalogue.get(self.catalogue.first_id))
+            m = self.catalogue.get(self.catalogue.first_id)
+            self.viewer.prepare(m)
+            background_thread()  # then the light of every voxel, so that a query's new points (matches
+            self.viewer.prepare_shade(m)  # beyond the overview, a new overview) do not wait for theirs
         except Exception:  # noqa: BLE001 - a map that cannot be read is reported by the warm-up
             pass
 

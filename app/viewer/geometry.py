@@ -153,6 +153,7 @@ class MapGeometry:
     _overviews: OrderedDict = field(default_factory=OrderedDict)
     _packed: OrderedDict = field(default_factory=OrderedDict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _shade_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def below(self, z: float | None) -> tuple[np.ndarray | None, np.ndarray]:
         """(rows, points) of the voxels at or below height ``z``; (None, all points) when z is None.
@@ -228,13 +229,14 @@ class MapGeometry:
             sh = self._shade
             if not self._shade_missing:
                 return sh[rows]
-        todo = rows[np.isnan(sh[rows])]
-        if len(todo):
-            val = voxel_shade(self.indices, self.points, rows=todo, keys=self._sorted_keys())
-            with self._lock:
-                fresh = np.isnan(sh[todo])
-                sh[todo[fresh]] = val[fresh]
-                self._shade_missing -= int(fresh.sum())
+        if np.isnan(sh[rows]).any():
+            with self._shade_lock:  # one computation at a time: a second scene asking for the same rows (the
+                todo = np.unique(rows[np.isnan(sh[rows])])  # overview made at map load) waits, not computing twice
+                if len(todo):
+                    val = voxel_shade(self.indices, self.points, rows=todo, keys=self._sorted_keys())
+                    with self._lock:
+                        sh[todo] = val
+                        self._shade_missing -= len(todo)
         return sh[rows]
 
     def _sorted_keys(self):

@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import re
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Literal, Sequence
@@ -46,7 +48,8 @@ from backend.latent_map import LatentMap
 from .colours import HIGHLIGHT, SELECTION
 from .geometry import CameraPose, GeometryCache, MapGeometry, box_segments, budget_rows, grid_rows, pack_points, project
 
-__all__ = ["DEFAULT_POINTS", "MapCloud", "Scene", "Viewer", "ceiling_cut", "check_budget", "client_request_path",
+__all__ = ["DEFAULT_POINTS", "MapCloud", "Scene", "Viewer", "background_thread", "ceiling_cut", "check_budget",
+           "client_request_path",
            "pose_of", "session_of_path", "share_points", "SESSION_RE"]
 
 log = logging.getLogger("lsm.viewer")
@@ -60,7 +63,23 @@ MIN_POINTS, MAX_POINTS = 1_000, 20_000_000
 CHUNK = 50_000  # detail points per node of a progressive refinement
 OVERVIEW_SHARE = 0.6  # of the budget: the overview; the rest: matches beyond it, then the detail looked at
 ZOOM_SHARE = 0.6  # a camera that sees less than this share of a map's shown voxels gets them refined
-_REFINER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lsm-refine")  # never on a request's thread
+PLACE_S = 3.0  # a client's camera reports count this long after the scene moved it, even if not at its pose
+BACKGROUND_NICE = 5  # background threads (refinements, warm-ups) yield the CPU to requests and the browser
+
+
+def background_thread(nice: int = BACKGROUND_NICE) -> None:
+    """Lower the calling thread's CPU priority by ``nice`` (Linux schedules threads one by one; elsewhere, or
+    without the right, nothing changes): work nobody waits for yet (a refinement, a warm-up) then runs on
+    what requests, the viewer's socket and, on a shared machine, a browser leave of the CPU."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(nice)))
+    except (AttributeError, OSError):
+        pass
+
+
+_REFINER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lsm-refine",
+                              initializer=background_thread)  # never on a request's thread
 
 
 def check_budget(points: Any) -> int:
@@ -284,7 +303,8 @@ class Scene:
         self._cut: float | None = None
         self._camera: dict | None = None  # {"pose": {...}} or {"preset": name}
         self._handles: dict[int, tuple[Any, dict[str, Any]]] = {}  # client id -> (client, node name -> handle)
-        self._placed: set[int] = set()  # clients moved to the scene's camera (their reports are looked through)
+        self._placed: set[int] = set()  # clients at the scene's camera (their reports are looked through)
+        self._placing: dict[int, tuple[np.ndarray, float]] = {}  # client id -> (position moved to, when)
         self._sent: dict[int, dict[str, _Overlay]] = {}  # client id -> overlay node name -> the overlay it shows
         self._shaded = True
         self._background: tuple[int, int, int] | None = None  # None: viser's own (white)
@@ -426,7 +446,9 @@ class Scene:
         """
         with self._lock:
             cloud = self._clouds[slot]
-            cloud._colors = self._check_colors(cloud.latent_map, colors)
+            colors = self._check_colors(cloud.latent_map, colors)
+            same_colours = colors is cloud._colors or np.array_equal(colors, cloud._colors)
+            cloud._colors = colors
             replan = not (isinstance(keep, str) and keep == "same")
             if replan:
                 new = None if keep is None else np.asarray(keep, bool)
@@ -434,6 +456,8 @@ class Scene:
                     new is not None and cloud._keep is not None and np.array_equal(new, cloud._keep))
                 replan = not same
                 cloud._keep = new
+            if same_colours and not replan:
+                return  # e.g. a tab showing its map again: nothing to send
             # the colours of what the clients draw now go out first, on their own (a few bytes per drawn
             # voxel): the points a new plan adds (matches beyond the overview, a new overview) follow
             self._recolour_nodes(cloud)
@@ -507,13 +531,29 @@ class Scene:
         its default camera sees a corner of the house, which would send detail the preset's view
         (moments later) drops again, in the middle of the first picture."""
         with self._lock:
-            if client_id is not None and self._camera is not None and client_id not in self._placed:
+            if client_id is not None and self._camera is not None and not self._arrived(client_id, pose):
                 return
             self._look_pose = pose
             if self._look_busy or not any(c._drawn is not None for c in self._clouds):
                 return
             self._look_busy = True
         _REFINER.submit(self._look_worker)
+
+    def _arrived(self, client_id: int, pose: CameraPose) -> bool:
+        """Whether ``pose`` is a client's own view: after the scene moved its camera (caller holds the lock),
+        once a report is at the pose it was moved to (viser moves it in a short transition, and reports
+        sent before the move can arrive after it), or ``PLACE_S`` after the move whatever it reports."""
+        placing = self._placing.get(client_id)
+        if placing is None:
+            return client_id in self._placed
+        target, since = placing
+        p = np.asarray(pose.position, np.float64)
+        scale = max(float(np.linalg.norm(target - np.asarray(pose.look_at, np.float64))), 1e-6)
+        if float(np.linalg.norm(p - target)) > 0.01 * scale and time.monotonic() - since < PLACE_S:
+            return False
+        del self._placing[client_id]
+        self._placed.add(client_id)
+        return True
 
     def _look_worker(self) -> None:
         while True:
@@ -824,7 +864,7 @@ class Scene:
         except (AssertionError, ValueError, RuntimeError):  # camera not reported yet / degenerate / gone
             return False
         with self._lock:
-            self._placed.add(client.client_id)
+            self._placing[client.client_id] = (np.asarray(pose["position"], np.float64), time.monotonic())
         return True
 
     # -------------------------------------------------------------- clients
@@ -845,6 +885,7 @@ class Scene:
             _, handles = self._handles.pop(client.client_id, (None, {}))
             self._sent.pop(client.client_id, None)
             self._placed.discard(client.client_id)
+            self._placing.pop(client.client_id, None)
         for h in handles.values():
             try:
                 h.remove()
@@ -861,6 +902,7 @@ class Scene:
             self._handles.pop(client_id, None)
             self._sent.pop(client_id, None)
             self._placed.discard(client_id)
+            self._placing.pop(client_id, None)
 
     @property
     def n_clients(self) -> int:
@@ -1147,6 +1189,13 @@ class Viewer:
         g.packed(pts)
         if shaded:
             g.shade_of(rows)
+
+    def prepare_shade(self, m: LatentMap, *, chunk: int = 250_000) -> None:
+        """The light of every voxel of ``m``, in chunks (a few tens of MB of temporaries at a time, not the
+        hundreds a whole 2.5M-voxel map's would take), for the nodes a query or a refinement adds later."""
+        g = self.geometry(m)
+        for k in range(0, m.n, chunk):
+            g.shade_of(np.arange(k, min(m.n, k + chunk)))
 
     # -------------------------------------------------------------- callbacks
     def on_connect(self, func: Callable[[str | None, Any], None]) -> Callable:
