@@ -173,6 +173,34 @@ def big_dash(tmp_path_factory):
         yield d
 
 
+def _decoded(vc) -> list[tuple[int, dict, bytes, list[int]]]:
+    """(frame number, message, the frame's binary tail, its buffer sizes) of every message a viewer client got,
+    in order. viser appends the arrays of a frame after its msgpack; ``binaryBufferLengths`` sizes them."""
+    import msgspec
+    import zstandard
+
+    out = []
+    for k, raw in enumerate(vc.raw()):
+        n, nc = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+        inner = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(raw[16:16 + nc], max_output_size=n))
+        for m in inner["messages"]:
+            out.append((k, m, raw, [16 + nc, *inner["binaryBufferLengths"]]))
+    return out
+
+
+def _array(m: dict, key: str, raw: bytes, sizes: list[int]) -> np.ndarray:
+    """A message's array ``key`` (e.g. a point cloud's points) decoded from its frame: the buffers follow
+    the compressed msgpack (``sizes[0]`` bytes in), each at an 8-byte aligned offset of the frame."""
+    a = m["props"][key] if "props" in m else m["updates"][key]
+    offset = sizes[0]
+    for i, length in enumerate(sizes[1:]):
+        offset += (8 - offset % 8) % 8
+        if i == a["__binary_index"]:
+            return np.frombuffer(raw[offset:offset + length], dtype=np.dtype(a["dtype"])).reshape(-1, 3)
+        offset += length
+    raise IndexError(a)
+
+
 def _clouds(vc) -> dict[str, int]:
     """Points of each point cloud node a viewer client has now, by name (a later message replaces a
     node). viser appends the arrays of a frame after its msgpack; ``binaryBufferLengths`` sizes them."""
@@ -235,8 +263,24 @@ def test_server_sends_an_overview_within_the_budget(big_dash):
         assert mask.sum() > 1000 and mask[drawn].sum() == mask.sum() and len(drawn) <= 100_000
         base = cloud._node_colors(cloud._drawn).tobytes()
         _wait(lambda: vc.has_bytes(base), "the query's colours of the overview at the viewer")
-        if len(cloud._extra):
-            _wait(lambda: "/maps/m0_matches" in _clouds(vc), "the matches beyond the overview at the viewer")
+        assert len(cloud._extra) > 0  # the sofa lies mostly beyond the overview: its own node
+        _wait(lambda: "/maps/m0_matches" in _clouds(vc), "the matches beyond the overview at the viewer")
+        # the colours of the drawn points went out first, on their own, before the points the query adds
+        seen = _decoded(vc)
+        recol = next(k for k, m, _, _ in seen if m.get("type") == "SceneNodeUpdateMessage"
+                     and m.get("name") == "/maps/m0" and "colors" in m.get("updates", {}))
+        added = next(k for k, m, _, _ in seen if m.get("type") == "PointCloudMessage"
+                     and m.get("name") == "/maps/m0_matches")
+        assert recol < added, (recol, added)
+        # points packed around the node's centre as float16, within an eighth of a voxel of the map's centres
+        k, m0, tail, sizes = next(x for x in reversed(seen) if x[1].get("type") == "PointCloudMessage"
+                                  and x[1].get("name") == "/maps/m0")
+        assert m0["props"]["points"]["dtype"] == "<f2" and m0["props"]["precision"] == "float16"
+        got = _array(m0, "points", tail, sizes).astype(np.float64)
+        (handles,) = [h for _, h in s.scene._handles.values()]  # this tab's one viewer client
+        node = np.asarray(handles["/maps/m0"].position, np.float64)  # where viser places the node
+        want = cloud.latent_map.positions[cloud._drawn]
+        assert np.abs(got + node - want).max() <= cloud.latent_map.cell_size / 8
         st_ = c.get("/api/view/style").json()["points"]
         assert st_["overview"] and st_["shown"] == len(drawn) <= 100_000
         # picking a voxel that is not drawn: answered from the full map
@@ -294,3 +338,74 @@ def test_a_zoomed_camera_refines_what_it_sees():
     far = camera_looking_at((10.0, -20.0, 25.0), (10.0, 7.5, 0.0), fov=1.2, aspect=1.6)
     scene.look(far)
     _wait(lambda: scene.points_state()["detail"] == 0, "the detail dropped")
+
+
+def test_pack_points_keeps_an_eighth_of_a_voxel():
+    """Points go to the viewer relative to their centre, as float16 only when that keeps every point within
+    an eighth of a voxel of where it is (a house at 0.02 m), else float32 (far out, or finer voxels)."""
+    from app.viewer.geometry import pack_points
+
+    rng = np.random.default_rng(0)
+    house = rng.uniform([0, 0, 0], [15, 12, 3], (20_000, 3)).astype(np.float32)
+    for cell, dtype in ((0.02, np.float16), (0.05, np.float16), (0.002, np.float32)):
+        centre, arr = pack_points(house, cell)
+        assert arr.dtype == dtype and arr.shape == house.shape
+        assert np.abs(arr.astype(np.float64) + centre - house).max() <= cell / 8
+    wide = np.concatenate([house, house + 40.0])  # 55 m across: float16 would round by 8 mm at 16-32 m
+    centre, arr = pack_points(wide, 0.02)
+    assert arr.dtype == np.float32 and np.abs(arr.astype(np.float64) + centre - wide).max() < 1e-5
+    centre, arr = pack_points(np.zeros((0, 3), np.float32), 0.02)
+    assert arr.shape == (0, 3)
+
+
+def test_the_default_camera_of_a_new_tab_is_not_refined(big_dash, monkeypatch):
+    """A tab's viewer reports viser's default camera before the scene moves it to the preset: that camera
+    (here zoomed onto a corner) is not looked through, so no detail is sent in the middle of the first
+    picture; reports at the pose the scene moved it to, and later ones, are."""
+    import app.viewer.scene as scene_mod
+    from _server import ViewerClient, session_headers
+
+    monkeypatch.setattr(scene_mod, "PLACE_S", 120.0)  # the test's pauses never end the placement by time
+    d = big_dash
+    h = session_headers()
+    c = httpx.Client(base_url=d.url, headers=h, timeout=120)
+    main_id = c.get("/api/maps").json()["maps"][0]["id"]
+    assert c.post("/api/view", json={"main_id": main_id}).status_code == 200
+    s = d.services.sessions.peek(h["X-LSM-Session"])
+    near = dict(position=(1.0, 1.0, 0.8), look_at=(1.0, 1.05, 0.0))  # a corner of the room, from 0.8 m
+    vc = ViewerClient(d.url, f"/viewer/s/{s.id}", **near)
+    try:
+        moved = _wait(lambda: next((m for _, m, _, _ in _decoded(vc) if m.get("type") == "SetCameraPositionMessage"),
+                                   None), "the scene moves the new client's camera")
+        looks = [m for _, m, _, _ in _decoded(vc) if m.get("type") == "SetCameraLookAtMessage"]
+        vc.send_camera(**near)  # still the default camera (a report sent before the move arrived)
+        time.sleep(2.0)
+        assert s.scene.points_state()["detail"] == 0 and not any(
+            k.startswith("/maps/m0_detail") for k in _clouds(vc))
+        vc.send_camera(moved["position"], looks[-1]["look_at"])  # the client got to the preset
+        vc.send_camera(**near)  # and the user zooms in: now refined
+        _wait(lambda: s.scene.points_state()["detail"] > 0, "the zoomed view refined")
+    finally:
+        vc.close()
+
+
+def test_a_map_prepared_at_load_is_shown_without_new_work():
+    """Viewer.prepare (run when the first map has loaded): a new tab's scene draws the very overview, packed
+    points and light made then (shared arrays, no second computation), and the light of every voxel follows."""
+    from app.viewer import Viewer
+
+    m = _grid_map()
+    v = Viewer(points=20_000)
+    try:
+        v.prepare(m)
+        g = v.geometry(m)
+        rows, pts = g.overview(None, 12_000)  # 60 % of the budget, as the scene plans it
+        packed = g.packed(pts)
+        assert packed[1].dtype == np.float16 and not np.isnan(g._shade[rows]).any()
+        assert g._shade_missing == m.n - len(rows)  # only the overview's light so far
+        (c,) = v.scene().show([m], cut="auto")
+        assert c._drawn is rows and c._drawn_points is pts and g.packed(c._drawn_points) is packed
+        v.prepare_shade(m, chunk=7_000)
+        assert g._shade_missing == 0 and np.array_equal(g.shade, GeometryCache()(m).shade)
+    finally:
+        v.stop()
