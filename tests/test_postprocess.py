@@ -267,7 +267,7 @@ def test_blur_batches_in_parallel_equal_the_dense_reference(monkeypatch):
     mask = occ & (rng.random(shape) < 0.4)
     for cell in (0.05, 0.02):
         assert np.array_equal(_on(occ, mask, PostProcess(), cell), dense_reference(occ, mask, PostProcess(), cell))
-    assert min(calls) > 4  # many batches each time
+    assert len([c for c in calls if c > 4]) >= 2  # many batches at each cell size
 
 
 def test_cost_follows_the_voxels_near_the_mask():

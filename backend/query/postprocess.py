@@ -232,8 +232,14 @@ class _Graph:
         if not part.any():
             return r
         den = self.occupancy(sigma, radius, truncate, part)
+        # G*x = G*O - G*(O \ x): where most of a tile's sources are in x, blur the few that are not
+        flip = part & (2 * cnt > t.count)
         num = np.zeros(n)
-        t.sums(part, x, w, sigma, truncate, num)
+        t.sums(part & ~flip, x, w, sigma, truncate, num, cnt)
+        if flip.any():
+            t.sums(flip, ~x, w, sigma, truncate, num, t.count - cnt)
+            sel = flip[t.own]
+            num[sel] = den[sel] - num[sel]
         sel = part[t.own]
         r[sel] = num[sel] / den[sel]  # den >= w[radius]^3 > 0: a voxel is its own source
         return r
@@ -358,15 +364,19 @@ class _Tiles:
                                             t1 - t0, p)
 
     def sums(self, tiles: np.ndarray, within: np.ndarray | None, w: np.ndarray, sigma: float, truncate: float,
-             out: np.ndarray) -> None:
+             out: np.ndarray, sizes: np.ndarray | None = None) -> None:
         """G * (the sources of ``within``, every source if None) at the voxels of the ``tiles``
         (bool per tile), written into ``out`` (per voxel); batches of whole tiles of about
         :data:`_CHUNK` sources, spread over the product workers (disjoint tiles, disjoint voxels)."""
         sel = np.flatnonzero(tiles)
+        if not len(sel):
+            return
         p, b, radius = self.p, self.b, self.radius
         most = max(1, _TABLE // (p * p))
-        size = self.count if within is None else np.bincount(self.slot, weights=within[self.row], minlength=self.k)
-        size = size[sel]
+        if sizes is None:  # sources of ``within`` per tile (the caller may know them)
+            sizes = self.count if within is None else np.bincount(self.slot, weights=within[self.row],
+                                                                  minlength=self.k)
+        size = sizes[sel]
         acc = np.concatenate([[0], np.cumsum(size)])
         cut = [0]
         for i in range(1, len(sel) + 1):
@@ -455,7 +465,8 @@ def _normalised_blur(m: LatentMap, mask: np.ndarray, sigma: float, radius: int, 
     fill the most rows (a surface's normal) goes last, so a surface stays a surface until the
     final sums and the work follows the occupied voxels, not the tiles' volume. A tile whose
     sources all lie in the mask has ratio 1. The mask's term G*mask is made from the mask's
-    voxels only; the occupancy term G*occupied depends on the voxels alone and is made once per
+    voxels only, or, in a tile where most sources are in the mask, as G*occupied - G*(occupied
+    outside the mask) from the others; the occupancy term G*occupied depends on the voxels alone and is made once per
     map, blur size and tile (:class:`_Graph`), so later queries do not pay it again.
     """
     g = _graph(m)
@@ -502,7 +513,7 @@ def _rows(slot, pos, vals, axis, k, p):
     table = np.zeros(k * p * p, dtype=bool)
     table[key] = True
     ukey = np.flatnonzero(table)
-    number = np.cumsum(table) - 1
+    number = np.cumsum(table, dtype=np.int32 if len(table) < 2 ** 31 else np.int64) - 1
     number[~table] = -1
     rows = np.zeros((len(ukey), p, vals.shape[1]))
     rows[number[key], pos[:, axis]] = vals
