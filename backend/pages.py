@@ -86,3 +86,52 @@ def release(a: np.ndarray) -> bool:
         return False
     r(0, a.shape[0])
     return True
+
+
+GATHER_SPAN_BYTES = 16 << 20  # a gather reads the rows of this many bytes of the matrix at a time
+
+
+def gather(a: np.ndarray, rows) -> np.ndarray:
+    """``a[rows]`` for a 1-d integer array ``rows`` (any order, repeats allowed). Of a read-only memory
+    map, the rows are read span by span of :data:`GATHER_SPAN_BYTES` in file order and each span's
+    pages dropped after it: scattered rows would otherwise map most of the matrix, since the kernel
+    maps the pages around a fault with it (a whole 2 MB folio where the page cache holds large ones)."""
+    rows = np.asarray(rows)
+    drop = releaser(a) if rows.ndim == 1 and rows.dtype.kind in "iu" and len(rows) else None
+    if drop is None:
+        return a[rows]
+    rows = rows.astype(np.int64, copy=False)
+    rows = np.where(rows < 0, rows + a.shape[0], rows)
+    if rows.min() < 0 or rows.max() >= a.shape[0]:
+        return a[rows]  # numpy's own IndexError
+    out = np.empty((len(rows),) + a.shape[1:], a.dtype)
+    order = np.argsort(rows, kind="stable")
+    srt = rows[order]
+    span = max(1, GATHER_SPAN_BYTES // max(1, a.strides[0]))
+    cuts = np.searchsorted(srt, np.arange(int(srt[0]) // span * span, int(srt[-1]) + span, span))
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        if hi > lo:
+            out[order[lo:hi]] = a[srt[lo:hi]]
+            drop(int(srt[lo]), int(srt[hi - 1]) + 1)
+    return out
+
+
+class ReleasingRows:
+    """A read-only view of an (N, ...) array whose ``view[rows]`` is :func:`gather`: for code that reads
+    scattered rows by fancy indexing (the distinctness sets' samples) from a memory map, so it holds
+    a span of the matrix at a time, not most of it. Other indexing goes to the array as it is."""
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.array = a
+        self.shape, self.ndim, self.dtype = a.shape, a.ndim, a.dtype
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+    def __getitem__(self, key):
+        if isinstance(key, np.ndarray) and key.ndim == 1 and key.dtype.kind in "iu":
+            return gather(self.array, key)
+        return self.array[key]
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.array, dtype=dtype)

@@ -252,12 +252,17 @@ def test_segmentation_cache_uses_the_fast_path(tmp_path, monkeypatch):
     assert np.array_equal(fast.scores, full.scores)
 
 
-def test_a_built_basis_is_used_from_its_cache_file_with_the_same_values(tmp_path, monkeypatch):
-    """Once stored, the coordinates and bounds of a built basis are the cache file's read-only mapping
-    (pages that every pass drops as it goes, not memory of the process), equal bit for bit to a basis
-    built in memory; the masks stay those of the full product."""
+@pytest.mark.parametrize("blocks", ["one", "several"])
+def test_a_built_basis_is_used_from_its_cache_file_with_the_same_values(tmp_path, monkeypatch, blocks):
+    """A basis is built straight into its cache file, block by block of features, and used from the
+    file's read-only mapping (pages that every pass drops as it goes, not memory of the process):
+    the same values bit for bit as a basis built in memory; the masks stay those of the full product,
+    also when the pass goes in several blocks (here 8, the last a part one)."""
     from backend.pages import releaser
 
+    if blocks == "several":
+        monkeypatch.setattr(fastpath, "CHUNK_ROWS", 500)
+        monkeypatch.setattr(fastpath, "BUILD_BLOCK_BYTES", 1)
     f, vec, lab = _low_rank(np.float16, seed=8)
     enc = _table(tmp_path, vec)
     path = write_map(_map(f, lab), tmp_path / "m.lsm.h5")

@@ -279,3 +279,29 @@ def test_streamed_passes_keep_one_block_of_a_mapped_matrix_and_its_values(mapped
     assert np.array_equal(got, expected)
     assert after - base > (0.5 if what == "dot_rows" else 0.9) * f.nbytes, (what, base, after)
     m.release_pages()
+
+
+def test_a_gather_of_scattered_rows_holds_a_span_of_a_mapped_matrix(mapped_200mb):
+    """pages.gather (the distinctness sets' samples, the fast path's sample and spot check): the rows of
+    a mapped matrix in any order with repeats, equal to fancy indexing, while the process holds a
+    span of it at a time; plain fancy indexing of the same 10 % of rows maps most of the matrix."""
+    from backend.pages import ReleasingRows, gather
+
+    p, feats = mapped_200mb
+    m = read_map(p, mmap=True)
+    f = m.features
+    rows = np.random.default_rng(1).choice(len(f), len(f) // 10)  # unsorted, with repeats
+    m.release_pages()
+    base = _rss_file()
+    peak, after, got = _peak_rss_file_during(lambda: gather(f, rows))
+    assert np.array_equal(got, feats[rows])
+    assert peak - base < f.nbytes / 4 and after - base < f.nbytes / 50, (base, peak, after)
+    assert np.array_equal(ReleasingRows(f)[rows[:1000]], feats[rows[:1000]])
+    assert np.array_equal(ReleasingRows(f)[10:20], feats[10:20])
+    assert np.array_equal(gather(feats, rows[:50]), feats[rows[:50]])  # in memory: plain indexing
+    with pytest.raises(IndexError):
+        gather(f, np.array([len(f)]))
+    _, after, got = _peak_rss_file_during(lambda: f[rows])
+    assert np.array_equal(got, feats[rows])
+    assert after - base > 0.5 * f.nbytes, (base, after)  # the measurement can fail
+    m.release_pages()

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..labels import UNLABELED, VOID
 from ..latent_map import LatentMap
+from ..pages import ReleasingRows, gather
 from ..metrics import (GaussianFit, all_pairs_w2, count_above_one, fit_gaussian, intra_map, label_kruskal,
                        separation, subsample_labels)
 from ..progress import Progress, scaled
@@ -50,7 +51,9 @@ def label_sets(m: LatentMap, name: str, opts: EvalOptions) -> LabelSets:
     exclude = () if opts.void_sets else (VOID, UNLABELED)  # the reference code keeps void and unlabeled sets
     samples = subsample_labels(m.labels, ratio=opts.subsample, minimum=opts.subsample_min, seed=opts.seed,
                                exclude=exclude)
-    rows = intra_map(m.features, m.labels, samples=samples, normalise=opts.normalise)
+    # scattered sampled rows of a mapped map: read span by span, each span's pages dropped after
+    # (backend/pages.py), so the stage holds a span of the matrix, not most of it
+    rows = intra_map(ReleasingRows(m.features), m.labels, samples=samples, normalise=opts.normalise)
     base = {"map": name, "method": m.meta.method, "encoder": m.meta.encoder}
     intra = [{**base, **r, "label": ls.names[r["label"]]} for r in rows]
     fits, skipped = [], []
@@ -59,7 +62,7 @@ def label_sets(m: LatentMap, name: str, opts: EvalOptions) -> LabelSets:
             skipped.append(f"{name}: label {ls.names[lab]} has {len(idx)} sampled voxel(s); "
                            f"a Gaussian fit needs 2 (set skipped)")
             continue
-        X = m.features[idx]  # the sampled rows only, in the map's dtype: fit_gaussian widens them chunk by chunk
+        X = gather(m.features, idx)  # the sampled rows only, in the map's dtype: fit_gaussian widens them chunk by chunk
         if opts.normalise:
             X = np.asarray(X, dtype=np.float64)
             nrm = np.linalg.norm(X, axis=1, keepdims=True)

@@ -51,7 +51,7 @@ from .. import products
 from ..errors import LSMError
 from ..io.atomic import atomic_path
 from ..latent_map import LatentMap
-from ..pages import release as release_pages, releaser
+from ..pages import gather, releaser
 from ..userdirs import private_dir, user_cache_dir
 
 log = logging.getLogger(__name__)
@@ -65,6 +65,7 @@ ENERGY = 0.997
 SAMPLE_ROWS = 16384
 SEED = 0
 CHUNK_ROWS = 32768  # rows per block of the interval pass (a few MB of float32 per block)
+BUILD_BLOCK_BYTES = 64 << 20  # features per block of the basis's pass (its coordinates go to the cache per block)
 # Above this fraction of unsure rows, they are read from one full product rather than gathered.
 RECHECK_FULL = 0.12
 PILOT_ROWS = 4096  # rows of the pilot block that estimates the unsure fraction
@@ -176,15 +177,14 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
             return m._fastpath
         key = _file_key(m) if use_cache else None
         b = _load(m, key) if key is not None else None
+        if b is None and key is not None:
+            try:
+                b = _build_stored(m, key)
+            except (OSError, LSMError) as e:  # a cache that cannot be written is only slower
+                log.info("fast-path basis not cached (%s)", e)
         if b is None:
             b = _build(m)
-            if key is not None:
-                try:
-                    _store(b, key)
-                except (OSError, LSMError) as e:  # a cache that cannot be written is only slower
-                    log.info("fast-path basis not cached (%s)", e)
-            else:
-                b.source = "memory"
+            b.source = "memory"
         m._fastpath = b
         return b
 
@@ -198,8 +198,13 @@ def _background(m: LatentMap, use_cache: bool) -> None:
         log.info("fast-path basis not made (%s)", e)
 
 
-def _build(m: LatentMap) -> Basis:
+def _build(m: LatentMap, start: Callable | None = None) -> Basis:
     """PCA of a seeded sample, then one pass: coordinates and rigorous residual bounds.
+
+    The pass goes in blocks of :data:`BUILD_BLOCK_BYTES` of features. ``start(B)``, if given, returns
+    a function that takes each block's coordinates in row order (written to the cache file by
+    :func:`_build_stored`: the (N, k) coordinates are then never all in memory) and the basis
+    returned has ``coords`` None; else they are collected in memory.
 
     With Z = fl(X B) from the product kernel, |Z - X B| <= gamma_D ||x|| per column, so with
     eps = gamma_D sqrt(k) ||x||, c = Z and dG >= ||B^T B - I||_2 (the Frobenius norm, float64):
@@ -210,8 +215,7 @@ def _build(m: LatentMap) -> Basis:
     n, d = f.shape
     rng = np.random.default_rng(SEED)
     rows = np.sort(rng.choice(n, size=min(n, SAMPLE_ROWS), replace=False))
-    xs = np.asarray(f[rows], dtype=np.float64)
-    release_pages(f)  # scattered rows map most pages of the matrix (with the pages around each fault)
+    xs = np.asarray(gather(f, rows), dtype=np.float64)  # span by span: scattered rows would map most of the matrix
     w, v = np.linalg.eigh(xs.T @ xs)
     w, v = np.maximum(w[::-1], 0), v[:, ::-1]
     total = float(w.sum()) or 1.0
@@ -220,14 +224,18 @@ def _build(m: LatentMap) -> Basis:
     B = np.ascontiguousarray(v[:, :k], dtype=np.float32)
     B64 = B.astype(np.float64)
     dG = float(np.linalg.norm(B64.T @ B64 - np.eye(k))) * (1 + 1e-6) + 1e-15 * k
-    coords = products.dot(f, B)  # (N, k) float32: the same kernel as every product
+    write = start(B) if start is not None else None
+    coords = np.empty((n, k), np.float32) if write is None else None
     g_d, g_k = _gamma(d), _gamma(k)
     col = float(np.sqrt(np.max(np.einsum("ij,ij->j", B64, B64))))  # largest column norm (~1)
     nx = m.norms.astype(np.float64) * (1 + 2 * _gamma(d)) * (1 + 1e-7)  # >= ||x||
     bounds = np.empty((n, 3), np.float32)
+    zero = m.norms == 0
+    block: list = [0, None]  # first row and coordinates of the block being bounded
 
     def job(s: int, e: int) -> None:
-        c = coords[s:e].astype(np.float64)
+        s0, cb = block
+        c = cb[s - s0:e - s0].astype(np.float64)
         x = nx[s:e]
         eps = g_d * col * np.sqrt(k) * x
         cc = np.einsum("ij,ij->i", c, c)
@@ -239,10 +247,18 @@ def _build(m: LatentMap) -> Basis:
             a32 = a.astype(np.float32)
             bounds[s:e, j] = np.where(a32 < a, np.nextafter(a32, np.float32(np.inf)), a32)
     # coords are Z itself: c . y is then computed in float32 from exactly these values
-    products.parallel_blocks(n, CHUNK_ROWS, job)
-    zero = m.norms == 0
-    bounds[zero] = 0  # a zero row: c = 0 and every product is exactly 0
-    coords[zero] = 0
+    step = max(1, BUILD_BLOCK_BYTES // (d * f.itemsize * CHUNK_ROWS)) * CHUNK_ROWS
+    for s0 in range(0, n, step):
+        e0 = min(n, s0 + step)
+        cb = products.dot(f[s0:e0], B)  # (rows, k) float32: the same kernel as every product
+        block[:] = [s0, cb]
+        products.parallel_blocks(e0 - s0, CHUNK_ROWS, lambda s, e: job(s0 + s, s0 + e))
+        cb[zero[s0:e0]] = 0  # a zero row: c = 0 and every product is exactly 0
+        if write is None:
+            coords[s0:e0] = cb
+        else:
+            write(cb)
+    bounds[zero] = 0
     return Basis(B, coords, bounds)
 
 
@@ -295,35 +311,36 @@ def _layout(n: int, d: int, k: int) -> tuple[int, int, int]:
     return d * k, d * k + n * k, d * k + n * k + 3 * n
 
 
-def _store(b: Basis, key: dict) -> None:
-    """Write ``b`` to the cache (B, coordinates and bounds as one flat float32 .npy, then the .json
-    that commits it) and make ``b`` use the file's mapping from then on: the coordinates (0.64 GB for
-    2.5M voxels at rank 64) are then pages of the page cache that every pass drops as it goes, not
-    memory of this process."""
+def _build_stored(m: LatentMap, key: dict) -> Basis:
+    """:func:`_build` straight into the cache (B, coordinates and bounds as one flat float32 .npy,
+    written block by block with plain writes, then the .json that commits it), and the basis used
+    from the file's read-only mapping: the coordinates (0.64 GB for 2.5M voxels at rank 64) are
+    pages of the page cache that every pass drops as it goes, never memory of this process."""
     folder = private_dir(_cache_dir(), create=True, field="fast-path cache")
-    n, k = b.coords.shape
-    d = b.B.shape[0]
-    i1, i2, total = _layout(n, d, k)
+    n, d = m.n, m.dim
     name = _name(key)
-    rows = max(1, (16 << 20) // (4 * k))
     with atomic_path(folder / f"{name}.npy", suffix=".npy", field="fast-path cache") as tmp:
-        with open(tmp, "wb") as fh:  # plain writes: the file's pages go to the page cache, not to this process
-            np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype(np.float32).str, "fortran_order": False,
-                                                     "shape": (total,)})
-            fh.write(np.ascontiguousarray(b.B, np.float32).tobytes())
-            for a in (b.coords, b.bounds):
-                for s in range(0, n, rows):
-                    fh.write(np.ascontiguousarray(a[s:s + rows], np.float32).tobytes())
+        with open(tmp, "wb") as fh:
+            def start(B: np.ndarray):
+                np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype(np.float32).str, "fortran_order": False,
+                                                         "shape": (_layout(n, d, B.shape[1])[2],)})
+                fh.write(np.ascontiguousarray(B, np.float32).tobytes())
+                return lambda c: fh.write(np.ascontiguousarray(c, np.float32).tobytes())
+            b = _build(m, start)
+            fh.write(np.ascontiguousarray(b.bounds, np.float32).tobytes())
         flat = np.load(tmp, mmap_mode="r", allow_pickle=False)
         check = _checksum(flat)
         del flat
+    k = b.rank
     meta = dict(key=key, k=k, checksum=check)
     with atomic_path(folder / f"{name}.json", field="fast-path cache") as tmp:  # written last: the commit
         tmp.write_text(json.dumps(meta))
+    i1, i2, _ = _layout(n, d, k)
     flat = np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)
     b.coords, b.bounds = flat[i1:i2].reshape(n, k), flat[i2:].reshape(n, 3)
     b.source = "built"
     _forget_older(folder, name)
+    return b
 
 
 def _forget_older(folder: Path, keep: str) -> None:
@@ -377,8 +394,8 @@ def _spot_check(m: LatentMap, b: Basis) -> bool:
     """Random rows of the map against the cached bounds (a cache of another file's rows fails)."""
     rng = np.random.default_rng()
     rows = np.sort(rng.choice(m.n, size=min(m.n, SPOT_ROWS), replace=False))
-    x = np.asarray(m.features[rows], dtype=np.float64)
-    c = np.asarray(b.coords[rows], dtype=np.float64)
+    x = np.asarray(gather(m.features, rows), dtype=np.float64)
+    c = np.asarray(gather(b.coords, rows), dtype=np.float64)
     B = b.B.astype(np.float64)
     e = x - c @ B.T
     resid = np.sqrt(np.einsum("ij,ij->i", e, e))
