@@ -412,12 +412,21 @@ def _native_cache_dir() -> Path:
 
 def _native_build() -> Path | None:
     """The compiled kernels (cached per source, compiler and flags); None if they cannot be built."""
-    if platform.machine().lower() not in ("x86_64", "amd64") or os.name != "posix":
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    return native_library("dot", _native_source())
+
+
+def native_library(name: str, src: str) -> Path | None:
+    """The shared library compiled from C source ``src`` with the system C compiler, cached as
+    ``{name}-{hash of source, compiler, flags and platform}.so`` in $LSM_CACHE_DIR or the user cache
+    (a private temporary folder when that is not writable); None without a compiler or on a
+    non-POSIX system. Also the 3d post-processing's loops (backend/query/postprocess.py)."""
+    if os.name != "posix":
         return None
     cc = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")]
     if not cc[0]:
         return None
-    src = _native_source()
     flags = ["-O3", "-shared", "-fPIC"]  # -O3: the GEMM micro-kernel needs its loops unrolled into registers
     key = hashlib.sha256("\0".join([src, *cc, *flags, platform.platform()]).encode()).hexdigest()[:16]
     for attempt in ("cache", "private"):
@@ -426,7 +435,7 @@ def _native_build() -> Path | None:
             # the library is loaded from there: the folder must be one only this user can write
             base = (private_dir(_native_cache_dir(), create=True, field="kernel cache") if attempt == "cache"
                     else Path(tempfile.mkdtemp(prefix="lsm-native-")))
-            target = base / f"dot-{key}.so"
+            target = base / f"{name}-{key}.so"
             if target.is_file():
                 return target
             work = Path(tempfile.mkdtemp(prefix=".build-", dir=base))

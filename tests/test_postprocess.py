@@ -5,6 +5,7 @@ behaviour (``3d-dense``) kept as it was, and the floor / wall recall of a 0.02 m
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 
@@ -86,6 +87,22 @@ def _within(a: np.ndarray, b: np.ndarray, k: int) -> bool:
     return not (a & ~ndimage.binary_dilation(b, np.ones((3, 3, 3), bool), iterations=k) if k else a & ~b).any()
 
 
+@pytest.fixture(params=["native", "numpy"])
+def loops(request, monkeypatch):
+    """Both ways of running the 3d steps: the native loops (backend/kernels/postprocess.c, where a C
+    compiler exists: then they must load) and numpy (LSM_NATIVE_POSTPROCESS=0)."""
+    module = sys.modules["backend.query.postprocess"]
+    if request.param == "numpy":
+        monkeypatch.setenv("LSM_NATIVE_POSTPROCESS", "0")
+        assert module._native() is None
+    else:
+        monkeypatch.setenv("LSM_NATIVE_POSTPROCESS", "1")
+        if module._native() is None:
+            assert not shutil.which("cc") and not shutil.which("gcc"), "a C compiler exists but the loops did not load"
+            pytest.skip("no C compiler: the native loops are not built here")
+    return request.param
+
+
 # ---------------------------------------------------------------------------------- step sizes
 @pytest.mark.parametrize("cell,closing,sigma,radius,dilation", [
     (0.05, 3, 0.8, 2, 1), (0.02, 8, 2.0, 6, 3), (0.1, 2, 0.4, 1, 1), (0.2, 1, 0.2, 1, 0), (0.03, 5, 4 / 3, 4, 2)])
@@ -143,7 +160,7 @@ def test_one_cell_plane_before_and_after():
 
 @pytest.mark.parametrize("cell", CELLS)
 @pytest.mark.parametrize("part", ["floor", "ceiling", "wall_x", "wall_y", "rod", "corner"])
-def test_matched_thin_structures_survive(cell, part):
+def test_matched_thin_structures_survive(cell, part, loops):
     occ, parts = room()
     st = PostProcess().in_cells(cell)
     got = _on(occ, parts[part], PostProcess(), cell)
@@ -176,7 +193,7 @@ def test_holes_in_a_matched_surface_are_closed():
 
 
 @pytest.mark.parametrize("cell,sigma_m", [(0.02, 0.04), (0.05, 0.04), (0.1, 0.08)])
-def test_isolated_false_positives_vanish(cell, sigma_m):
+def test_isolated_false_positives_vanish(cell, sigma_m, loops):
     """Lone matched voxels and a two-voxel speck on unmatched surfaces disappear (at 0.1 m the
     0.04 m blur is smaller than a voxel: there it takes sigma 0.08 m, the reference code's 0.8
     cells), while a matched floor in the same room survives. (A false positive within twice the
@@ -211,7 +228,7 @@ def _switches(rng):
 
 
 @pytest.mark.parametrize("seed", range(12))
-def test_random_grids_equal_the_dense_reference(seed):
+def test_random_grids_equal_the_dense_reference(seed, loops):
     rng = np.random.default_rng(seed)
     cell = float(rng.choice(CELLS))
     shape = tuple(int(s) for s in rng.integers(4, 30, 3))
@@ -223,7 +240,7 @@ def test_random_grids_equal_the_dense_reference(seed):
 
 
 @pytest.mark.parametrize("seed,cell", [(0, 0.05), (1, 0.02), (2, 0.05), (3, 0.1)])
-def test_thin_random_scenes_over_many_tiles_equal_the_dense_reference(seed, cell):
+def test_thin_random_scenes_over_many_tiles_equal_the_dense_reference(seed, cell, loops):
     """Planes of all three orientations, rods and noise in a box of several blur tiles per axis
     (each tile picks its own pass order), a noisy mask."""
     rng = np.random.default_rng(seed)
@@ -247,7 +264,7 @@ def test_thin_random_scenes_over_many_tiles_equal_the_dense_reference(seed, cell
         assert np.array_equal(_on(occ, mask, pp, cell), dense_reference(occ, mask, pp, cell)), pp
 
 
-def test_blur_batches_in_parallel_equal_the_dense_reference(monkeypatch):
+def test_blur_batches_in_parallel_equal_the_dense_reference(monkeypatch, loops):
     """Tiles cut into many small batches, run by the product workers at once (each writes its own
     voxels): the same masks as the dense reference."""
     module = sys.modules["backend.query.postprocess"]  # (backend.query.postprocess is also the function's name)
@@ -374,7 +391,7 @@ def test_topdown_without_padding_is_scipy_on_the_cropped_box():
     assert padded[border & mask].sum() > got[border & mask].sum()
 
 
-def test_kept_structures_give_the_same_masks_whatever_came_before():
+def test_kept_structures_give_the_same_masks_whatever_came_before(loops):
     """The voxel graph, tile cuts and occupancy blur kept on a map (made by the first query, or by
     prepare_postprocess as the dashboard does at load) give every later query, with other masks
     and other sizes, from several threads at once, what a fresh map gives."""

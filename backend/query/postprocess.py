@@ -21,21 +21,31 @@ Where the steps run (``PostProcess.where``):
 
 from __future__ import annotations
 
+import ctypes
 import itertools
+import logging
+import os
+import shutil
 import threading
+from importlib import resources
 
 import numpy as np
 from scipy import ndimage
 
 from ..errors import LSMError
 from ..latent_map import LatentMap
-from ..products import parallel_blocks
+from ..products import native_library, parallel_blocks
 from .params import PostProcess, Steps
 
 _MAX_KEY = 2 ** 62  # linear keys of a box must fit in int64
 _CHUNK = 100_000  # blur sources per batch of tiles (bounds the row arrays to some tens of MB)
 _TABLE = 4_000_000  # row-table cells per batch of tiles
 _LUT_CELLS = 64_000_000  # tile boxes up to this size are looked up in a table
+# Grown tiles of up to this many cells (side p = 8 radius <= 161: sigma <= ~7 cells) are blurred by
+# the native loops in a dense buffer per worker (2 x 8 + 2 x 4 bytes a cell: 100 MB at the limit).
+_NATIVE_MAX_CELLS = 1 << 22
+
+log = logging.getLogger(__name__)
 
 
 def postprocess(m: LatentMap, mask: np.ndarray, pp: PostProcess) -> np.ndarray:
@@ -378,10 +388,26 @@ class _Tiles:
                                                                   minlength=self.k)
         size = sizes[sel]
         acc = np.concatenate([[0], np.cumsum(size)])
+        lib = _native()
+        native = lib is not None and p ** 3 <= _NATIVE_MAX_CELLS and self.row.dtype == np.int32
         cut = [0]
         for i in range(1, len(sel) + 1):
-            if acc[i] - acc[cut[-1]] >= _CHUNK or i - cut[-1] >= most or i == len(sel):
+            if acc[i] - acc[cut[-1]] >= _CHUNK or (i - cut[-1] >= most and not native) or i == len(sel):
                 cut.append(i)
+        if native:
+            wi = None if within is None else np.ascontiguousarray(within, dtype=bool).view(np.uint8)
+            wc = np.ascontiguousarray(w, dtype=np.float64)
+            args = [self.starts.ctypes.data, self.pack.ctypes.data, self.row.ctypes.data,
+                    None if wi is None else wi.ctypes.data, self.tstarts.ctypes.data, self.targets.ctypes.data,
+                    self.tpos.ctypes.data, self.perm.ctypes.data, wc.ctypes.data, radius, b, p, out.ctypes.data]
+
+            def native_job(j0: int, j1: int) -> None:
+                for j in range(j0, j1):
+                    if lib.lsm_blur_tiles(sel.ctypes.data, cut[j], cut[j + 1], *args) != 0:
+                        raise MemoryError("post-processing: no memory for a tile's blur buffers")
+
+            parallel_blocks(len(cut) - 1, 1, native_job)
+            return
         blur = dict(sigma=sigma, truncate=truncate, p=p, b=b, radius=radius)
 
         def batch(i0: int, i1: int) -> None:
@@ -413,10 +439,57 @@ class _Tiles:
         parallel_blocks(len(cut) - 1, 1, job)
 
 
+_NATIVE = None  # None: not tried yet; False: unavailable; else the library
+_NATIVE_LOCK = threading.Lock()
+
+
+def _native():
+    """The native loops (backend/kernels/postprocess.c), built on first use; None if unavailable or
+    switched off (``LSM_NATIVE_POSTPROCESS=0``; then numpy runs the same steps, same masks)."""
+    global _NATIVE
+    if os.environ.get("LSM_NATIVE_POSTPROCESS", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    if _NATIVE is None:
+        with _NATIVE_LOCK:
+            if _NATIVE is None:
+                _NATIVE = _native_load() or False
+    return _NATIVE or None
+
+
+def _native_load():
+    try:
+        src = resources.files("backend").joinpath("kernels/postprocess.c").read_text(encoding="utf-8")
+        path = native_library("postprocess", src)
+        if path is None:
+            log.info("native post-processing loops unavailable (no C compiler); using numpy")
+            return None
+        lib = ctypes.CDLL(str(path))
+        if path.parent.name.startswith("lsm-native-"):  # a private build: loaded, so no longer needed
+            shutil.rmtree(path.parent, ignore_errors=True)
+        ptr, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int32
+        lib.lsm_spread.argtypes = [ptr, i64, ptr, ptr, i32, ptr]
+        lib.lsm_spread.restype = ctypes.c_int
+        lib.lsm_blur_tiles.argtypes = [ptr, i64, i64] + [ptr] * 9 + [i32, i32, i32, ptr]
+        lib.lsm_blur_tiles.restype = ctypes.c_int
+        return lib
+    except Exception as e:  # never fatal: numpy computes the same steps
+        log.warning("native post-processing loops not loaded (%s); using numpy", e)
+        return None
+
+
 def _spread(g: _Graph, seeds: np.ndarray, within: np.ndarray | None, depth: int) -> np.ndarray:
     """Cross steps from ``seeds`` over occupied voxels (only into ``within`` if given), at most
     ``depth``: the number of steps to each voxel, -1 where not reached. ``>= 0`` is ``depth``
     iterations of the cross's dilation restricted to the occupied voxels."""
+    lib = _native()
+    if lib is not None and g.nbr.dtype == np.int32:
+        dist = np.empty(len(seeds), dtype=np.int32)
+        sd = np.ascontiguousarray(seeds, dtype=bool).view(np.uint8)
+        wi = None if within is None else np.ascontiguousarray(within, dtype=bool).view(np.uint8)
+        if lib.lsm_spread(g.nbr.ctypes.data, len(sd), sd.ctypes.data, None if wi is None else wi.ctypes.data,
+                          int(depth), dist.ctypes.data) == 0:
+            return dist
+        raise MemoryError("post-processing: no memory for the spread's fronts")
     dist = np.full(len(seeds), -1, dtype=np.int32)
     dist[seeds] = 0
     front = np.flatnonzero(seeds)
