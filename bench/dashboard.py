@@ -279,12 +279,16 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                 # viser's notice about software WebGL and its panel are not voxels
                 frame.add_style_tag(content='[class*="mantine-Notification"], [data-floating-window] '
                                             '{ display: none !important; }')
+                while not any(k for _, _, k, _ in viewer_frames()):
+                    # no screenshots before point clouds reached the viewer: before, viser's own page can pass
+                    # the pixel test, and a screenshot of a software-WebGL page takes 0.2-2 s of the CPU the
+                    # page and the server are using to get there
+                    assert time.time() - t0 < timeout, "no points"
+                    time.sleep(0.05)
                 while True:
                     ts = time.time()
-                    # voxels: only once point clouds reached the viewer (before, viser's own page can pass)
-                    arrived = any(k for _, _, k, _ in viewer_frames())
                     img = _view_pixels(pg)
-                    if arrived and (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
+                    if (np.abs(img - 255).max(axis=2) > 40).sum() > 2000:
                         break
                     assert time.time() - t0 < timeout, "no picture"
                     time.sleep(0.2)

@@ -409,3 +409,16 @@ def test_a_map_prepared_at_load_is_shown_without_new_work():
         assert g._shade_missing == 0 and np.array_equal(g.shade, GeometryCache()(m).shade)
     finally:
         v.stop()
+
+
+def test_the_top_of_a_wall_is_not_darkened_by_the_next_rows_floor():
+    """voxel_shade looks a few cells up for something just above a top: above the grid there is nothing
+    (a key past the grid's top used to alias the floor of the next row, darkening every wall top by 12 %)."""
+    from app.viewer.geometry import voxel_shade
+
+    floor = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0], indexing="ij"), -1).reshape(-1, 3)
+    wall = np.stack(np.meshgrid([0], np.arange(10), np.arange(1, 6), indexing="ij"), -1).reshape(-1, 3)
+    idx = np.concatenate([floor, wall])
+    sh = voxel_shade(idx, idx * 0.05)
+    tops = np.flatnonzero((idx[:, 0] == 0) & (idx[:, 2] == 5))
+    assert np.all(sh[tops] == 1.0), sh[tops]

@@ -306,14 +306,17 @@ def voxel_shade(indices: np.ndarray, points: np.ndarray, *, rows: np.ndarray | N
     if n == 0:
         return np.ones(0, np.float32)
 
-    def key(a: np.ndarray) -> np.ndarray:
+    def key(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cell keys of ``a`` and which are inside the grid (a key outside would alias another cell:
+        a voxel a few cells below the top looking up, to the floor of the next row)."""
         loc = a - lo
-        return (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2]
+        inside = ((loc >= 0) & (loc < shape)).all(axis=1)
+        return np.where(inside, (loc[:, 0] * shape[1] + loc[:, 1]) * shape[2] + loc[:, 2], 0), inside
 
     def occupied(a: np.ndarray) -> np.ndarray:
-        q = key(a)
+        q, inside = key(a)
         pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
-        return keys[pos] == q
+        return inside & (keys[pos] == q)
 
     normal = np.zeros((n, 3))
     contact = np.zeros(n)
