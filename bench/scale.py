@@ -500,6 +500,11 @@ def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
     print(f"  {size.name}: warm-up query (norms, basis) {time.perf_counter() - t:.1f} s", flush=True)
     out = []
     for mode in MODES:
+        if mode == "vlmaps":  # the first one makes the map's post-processing structures (the dashboard: at load)
+            t, c = time.perf_counter(), time.process_time()
+            run(m, QueryParams(QUERY, mode=mode), enc)
+            print(f"  {size.name}: first vlmaps query (makes the post-processing's voxel graph, tiles and occupancy "
+                  f"blur) {time.perf_counter() - t:.2f} s (CPU {time.process_time() - c:.2f} s)", flush=True)
         dt, _ = _timed(lambda: run(m, QueryParams(QUERY, mode=mode), enc))
         out.append(figure(f"{size.name} query {mode} (in process)", dt, "s", 1.5 * t_read,
                           ref=f"= {dt / t_read:.2f}x (CPU {LAST_CPU:.2f} s)"))
