@@ -117,9 +117,11 @@ def gather(a: np.ndarray, rows) -> np.ndarray:
 
 
 class ReleasingRows:
-    """A read-only view of an (N, ...) array whose ``view[rows]`` is :func:`gather`: for code that reads
-    scattered rows by fancy indexing (the distinctness sets' samples) from a memory map, so it holds
-    a span of the matrix at a time, not most of it. Other indexing goes to the array as it is."""
+    """A read-only view of an (N, ...) array for code that reads its rows by indexing: ``view[rows]``
+    (a 1-d integer array) is :func:`gather`, ``view[start:stop]`` a copy of those rows whose pages
+    are then dropped (of a read-only memory map), so the distinctness sets' samples and a re-voxelising
+    pass in blocks hold a span or a block of the matrix at a time, not most of it. Other indexing
+    goes to the array as it is."""
 
     def __init__(self, a: np.ndarray) -> None:
         self.array = a
@@ -131,6 +133,13 @@ class ReleasingRows:
     def __getitem__(self, key):
         if isinstance(key, np.ndarray) and key.ndim == 1 and key.dtype.kind in "iu":
             return gather(self.array, key)
+        if isinstance(key, slice) and key.step in (None, 1):
+            drop = releaser(self.array)
+            if drop is not None:
+                start, stop, _ = key.indices(len(self.array))
+                out = np.array(self.array[key])
+                drop(start, stop)
+                return out
         return self.array[key]
 
     def __array__(self, dtype=None, copy=None):

@@ -305,3 +305,26 @@ def test_a_gather_of_scattered_rows_holds_a_span_of_a_mapped_matrix(mapped_200mb
     assert np.array_equal(got, feats[rows])
     assert after - base > 0.5 * f.nbytes, (base, after)  # the measurement can fail
     m.release_pages()
+
+
+def test_the_resolution_sweep_revoxelises_a_mapped_map_a_block_at_a_time(mapped_200mb):
+    """lsm eval's resolution sweep re-voxelises a mapped map through ReleasingRows: the same coarser
+    map as from the features as they are, and the process does not keep the matrix's pages (plain:
+    it does, which the same measurement shows)."""
+    from backend.evaluation.resolution import _ReleasingMap
+    from backend.resolution import revoxelise
+    from backend.voxels import BLOCK_ROWS
+
+    p, _ = mapped_200mb
+    m = read_map(p, mmap=True)
+    m.release_pages()
+    base = _rss_file()
+    peak, after, a = _peak_rss_file_during(lambda: revoxelise(_ReleasingMap(m), 0.1))
+    block = BLOCK_ROWS * m.features.strides[0]  # revoxelise's blocks: here 64 MB of the 200
+    assert peak - base < block + m.features.nbytes / 10 and after - base < m.features.nbytes / 50, (base, peak, after)
+    _, after, b = _peak_rss_file_during(lambda: revoxelise(m, 0.1))
+    assert after - base > 0.9 * m.features.nbytes, (base, after)
+    for name in ("indices", "features", "labels", "weights"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert (a.cell_size, a.meta) == (b.cell_size, b.meta) and a.n < m.n
+    m.release_pages()

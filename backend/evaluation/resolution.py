@@ -17,6 +17,7 @@ from ..errors import LSMError
 from ..latent_map import LatentMap
 from ..metrics import aggregate_by
 from ..progress import Progress, scaled
+from ..pages import ReleasingRows
 from ..resolution import cell_factor, map_bits, revoxelise
 from .options import EvalOptions, Query
 from .queryability import query_rows
@@ -102,12 +103,26 @@ def sweep(m: LatentMap, name: str, queries: Sequence[Query], enc, opts: EvalOpti
             skipped.append(f"{name}: resolution {r:g} m is not an integer multiple of the map's "
                            f"{m.cell_size:g} m (skipped)")
             continue
-        mv = revoxelise(m, r)
+        mv = revoxelise(_ReleasingMap(m), r)
         levels.append(Level(float(r), mv.n, map_bits(mv), query_rows(mv, name, queries, enc, opts, force, sub),
                             "revoxelised"))
     for c, (_, nb) in sorted(built.items()):
         skipped.append(f"{nb}: its cell size {c:g} m is not in the resolution sweep (not used)")
     return Sweep(levels, skipped)
+
+
+class _ReleasingMap:
+    """``m`` for :func:`revoxelise`, whose features are read in blocks through a
+    :class:`~backend.pages.ReleasingRows`: of a memory-mapped map, each block's pages are dropped
+    once summed, so the pass holds a block of the matrix, not all of it (2.56 GB of a 2.5M x 512
+    map, on top of the coarser map's sums). Everything else is ``m``'s."""
+
+    def __init__(self, m: LatentMap) -> None:
+        self._m = m
+        self.features = ReleasingRows(m.features)
+
+    def __getattr__(self, name: str):
+        return getattr(self._m, name)
 
 
 def resolution_table(sweeps: Sequence[Sweep], modes: Sequence[str], *, absent: str) -> list[dict]:
