@@ -304,7 +304,9 @@ def measure_view(maps: list, *, points: int | None = None, query: str = "sofa", 
                     "performance.getEntriesByType('resource').filter(e => e.name.includes('/api/'))"
                     ".map(e => ({name: e.name, end: e.responseEnd}))")}  # since the page's navigation
                 log(f"  first picture {out['first_picture_s']:.1f} s ({out['first_bytes'] / 1e6:.1f} MB over the "
-                    f"viewer's websocket)")
+                    f"viewer's websocket; page ready {out['page_ready_s']:.1f} s, the viewer's first frame "
+                    f"{out['first_frame_s']:.1f} s, its points {out['points_arrived_s']:.1f} s, the last screenshot "
+                    f"took {out['first_picture_shot_s']:.1f} s; load {os.getloadavg()[0]:.1f})")
                 time.sleep(2.0)  # the camera's first reports and their refinements settle
                 pg.select_option("#mode", mode)
                 time.sleep(0.5)

@@ -31,6 +31,7 @@ from .projection import Projections
 from .session import Session, SessionManager
 
 MIRROR_S = 0.1  # a presenter's camera reaches its followers at most this long after it moved
+VIEW_WARM_S = 60.0  # the queries' warm-up waits at most this long for the first map's 3D view
 
 
 class Services:
@@ -54,6 +55,7 @@ class Services:
         self._class_jobs: OrderedDict[tuple, Job] = OrderedDict()
         self._lock = threading.Lock()
         self._relays: dict[str, _CameraRelay] = {}
+        self._view_ready = threading.Event()  # the first map's 3D view is prepared (or failed)
         self._stop = threading.Event()
         self._janitor: threading.Thread | None = None
         if viewer is not None:
@@ -91,19 +93,22 @@ class Services:
         threading.Thread(target=self._warm, daemon=True, name="lsm-warm").start()
         if self.viewer is not None:
             threading.Thread(target=self._prepare_view, daemon=True, name="lsm-view-warm").start()
+        else:
+            self._view_ready.set()
         if self._janitor is None:
             self._janitor = threading.Thread(target=self._sweep_loop, daemon=True, name="lsm-sessions")
             self._janitor.start()
 
     def _warm(self) -> None:
-        """Read the first map at full priority (everything waits for it), then warm what its first queries
-        need (label embeddings, the segmentation prediction: seconds of CPU on a large map) as background
-        work, which leaves the CPU to a first picture being drawn meanwhile."""
+        """Read the first map, then warm what its first queries need (label embeddings, the segmentation
+        prediction: seconds of CPU on a large map) once the first map's 3D view is ready (a tab's first
+        picture waits for that). Not at a lower priority: the thread pools of the products it is the first
+        to use (backend/products.py) are made by it, and threads inherit their maker's priority."""
         try:
             self.catalogue.get(self.catalogue.first_id)
         except Exception:  # noqa: BLE001 - catalogue.warm reports it and moves on to the next map
             pass
-        background_thread()
+        self._view_ready.wait(VIEW_WARM_S)
         self.catalogue.warm()
 
     def _prepare_view(self) -> None:
@@ -112,10 +117,12 @@ class Services:
         try:
             m = self.catalogue.get(self.catalogue.first_id)
             self.viewer.prepare(m)
-            background_thread()  # then the light of every voxel, so that a query's new points (matches
-            self.viewer.prepare_shade(m)  # beyond the overview, a new overview) do not wait for theirs
         except Exception:  # noqa: BLE001 - a map that cannot be read is reported by the warm-up
-            pass
+            return
+        finally:
+            self._view_ready.set()
+        background_thread()  # then the light of every voxel, so that a query's new points (matches beyond
+        self.viewer.prepare_shade(m)  # the overview, a new overview) do not wait for theirs
 
     def _sweep_loop(self) -> None:
         period = max(0.05, min(30.0, self.sessions.timeout / 3))

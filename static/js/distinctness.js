@@ -9,7 +9,7 @@ dropped, and within a run the bar never goes below what it showed. */
 
 import { api } from "./api.js";
 import { UI } from "./store.js";
-import { $, fmt } from "./util.js";
+import { $, fmt, plotly } from "./util.js";
 import { FONT, PLOT_CFG, emptyPlot } from "./plots.js";
 
 const PLACE = { intra: "intra-plot", w2: "w2-plot", box: "box-plot", resolution: "res-plot" };
@@ -56,7 +56,7 @@ export async function refreshEval() {
 }
 
 /** Draw the panels of ``figs`` (``state``: partial or final); a pending panel keeps its message. */
-function draw(figs, state, mm) {
+async function draw(figs, state, mm) {
   $("#w2-sub").textContent = mm ? `${mm.method} (${mm.encoder})` : "";
   for (const [k, id] of Object.entries(PLACE)) {
     const f = figs[k];
@@ -78,6 +78,7 @@ function draw(figs, state, mm) {
       if (layout[ax].title) layout[ax].title = Object.assign({}, typeof layout[ax].title === "object" ? layout[ax].title : { text: layout[ax].title }, { standoff: 4, font: { size: 11 } });
     for (const ax of Object.keys(layout).filter((a) => /^[xy]axis\d*$/.test(a)))
       layout[ax] = Object.assign({ gridcolor: "#eef0f3", zerolinecolor: "#d0d4da" }, layout[ax]);
+    await plotly();  // run once, when the first figure is drawn
     Plotly.react(id, f.data || [], layout, PLOT_CFG);
   }
 }

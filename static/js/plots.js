@@ -3,7 +3,7 @@ split GT+ / GT-; the PNG/SVG buttons of every chart and the plot style the other
 
 import { api } from "./api.js";
 import { UI } from "./store.js";
-import { $, $$, colour, debounce, esc, fmt, toast } from "./util.js";
+import { $, $$, colour, debounce, esc, fmt, plotly, toast } from "./util.js";
 
 export const PLOT_CFG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["lasso2d", "select2d", "toImage"] };
 export const FONT = { family: getComputedStyle(document.documentElement).getPropertyValue("--font"), size: 11, color: "#1f2933" };
@@ -23,7 +23,7 @@ let panelsId = 0;
 
 /** Fetch and draw the PR curve and the histogram of the current query (main map). */
 export async function loadPanels() {
-  if (!window.Plotly) return;
+  try { await plotly(); } catch (e) { toast(e.message); return; }
   // the palette, as app.css has it: orange / blue only for GT+ / GT- voxels; the curve and the
   // threshold marks are neutral (green, red and purple mean TP, FP and FN in the 3D view)
   const ORANGE = colour("match"), BLUE = colour("non-match");
@@ -91,7 +91,7 @@ export function plotFilename(id) {
 function downloadPlot(id, format) {
   const el = $("#" + id);
   if (!el || !el.data) { toast("Nothing to download yet"); return; }
-  Plotly.downloadImage(el, { format, filename: plotFilename(id), width: el.clientWidth * 2 > 600 ? 900 : 600, height: 500 });
+  if (window.Plotly) Plotly.downloadImage(el, { format, filename: plotFilename(id), width: el.clientWidth * 2 > 600 ? 900 : 600, height: 500 });
 }
 
 /** PNG and SVG buttons in the corner of every chart. */

@@ -25,7 +25,7 @@ off screen (at least half of it must show).
 
 import { api, fetchFile } from "./api.js";
 import { UI, on } from "./store.js";
-import { $, colour, esc, fmt, fmtInt, readable, toast } from "./util.js";
+import { $, colour, esc, fmt, fmtInt, plotly, readable, toast } from "./util.js";
 import { FONT } from "./plots.js";
 
 const PLOT = "proj-plot";
@@ -263,6 +263,7 @@ function placeMark() {
 }
 
 async function draw(t0, what) {
+  await plotly();
   const el = $("#" + PLOT);
   if (!el.data) el.innerHTML = "";
   const layout = { font: FONT, margin: { l: 34, r: 8, t: 6, b: 30 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff",

@@ -16,6 +16,24 @@ export function usePalette(palette) {
   for (const [k, v] of Object.entries(palette || {})) document.documentElement.style.setProperty("--" + k.replace(/_/g, "-"), v);
 }
 
+let plotlyLoading = null;
+/** plotly.js, run once: when a chart first needs it, or when boot.js asks after the 3D view has started
+ * (parsing its 3.5 MB on the main thread the same-origin 3D view shares delayed the view's first picture).
+ * Resolves to window.Plotly. */
+export function plotly() {
+  if (window.Plotly) return Promise.resolve(window.Plotly);
+  if (!plotlyLoading) {
+    plotlyLoading = new Promise((resolve, reject) => {
+      const s = document.createElement("script");
+      s.src = "/vendor/plotly.min.js"; s.async = true;
+      s.onload = () => resolve(window.Plotly);
+      s.onerror = () => { plotlyLoading = null; reject(new Error("could not load plotly.js")); };
+      document.head.appendChild(s);
+    });
+  }
+  return plotlyLoading;
+}
+
 export function debounce(fn, ms) {
   let t;
   return (...a) => { clearTimeout(t); t = setTimeout(() => fn(...a), ms); };
