@@ -3,6 +3,7 @@ predicted labels equal the full product's bit for bit, and its cache follows the
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -326,3 +327,33 @@ def test_suspended_runs_the_full_product_and_makes_no_basis(tmp_path, monkeypatc
     fast_rows = queryability._query_rows(m, "m", qs, enc, opts, False, None)
     assert fastpath.last_stats().rows == m.n and fastpath.last_stats().rank > 0
     assert fast_rows == rows
+
+
+def test_without_build_uses_a_cached_basis_and_starts_none(tmp_path, monkeypatch):
+    """fastpath.without_build() (a one-shot `lsm query`): no basis is started (the full product gives
+    the mask), a cached one is used; and `lsm query` in a child process exits at once."""
+    import subprocess
+    import sys
+    import threading
+
+    f, vec, lab = _low_rank(np.float32, seed=11)
+    enc = _table(tmp_path, vec)
+    path = write_map(_map(f, lab), tmp_path / "m.lsm.h5")
+    q = QueryParams("sofa", mode="threshold", threshold=0.3)
+    m = read_map(path)
+    with fastpath.without_build():
+        fast, full, st = _both(m, q, enc, monkeypatch)
+    assert st.basis == "building, full product" and np.array_equal(fast.mask, full.mask)
+    assert m._fastpath is None and not any(t.name == "lsm-fastpath-basis" for t in threading.enumerate())
+    fastpath.basis(m)  # made (and cached) by someone else
+    m2 = read_map(path)
+    with fastpath.without_build():
+        fast, full, st = _both(m2, q, enc, monkeypatch)
+    assert st.basis == "cache" and np.array_equal(fast.mask, full.mask)
+    env = {**os.environ, "LSM_FASTPATH": "always", "LSM_CACHE_DIR": str(tmp_path / "other-cache"), "HF_HUB_OFFLINE": "1"}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "query", str(path), "sofa", "--mode", "threshold", "--json"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    monkeypatch.setenv("LSM_FASTPATH", "0")
+    assert json.loads(r.stdout)["n_matches"] == run(m2, QueryParams("sofa", mode="threshold"), enc).n_matches
+    assert not (tmp_path / "other-cache" / "fastpath").exists() or not list((tmp_path / "other-cache" / "fastpath").glob("*.npy"))

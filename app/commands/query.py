@@ -16,6 +16,7 @@ from backend.io.atomic import atomic_path, check_target
 from backend.io.export import export_points
 from backend.jsonsafe import clean
 from backend import query
+from backend.query import fastpath
 
 
 def add_encoder_arguments(p) -> None:
@@ -51,7 +52,8 @@ def run(args) -> int:
     enc = resolve_encoder(m, args.encoder, force=args.force_encoder)
     m.norms  # one pass over every feature (and its check), which drops the pages it read as it goes
     # (backend/pages.py): the query's passes and memory come on top of a block of the map, not of the map
-    res = query.run(m, params, enc, force_encoder=args.force_encoder)
+    with fastpath.without_build():  # one shot: a cached basis is used, none is started and abandoned at exit
+        res = query.run(m, params, enc, force_encoder=args.force_encoder)
     if tp.mode == "labels" and m.labels is None:
         raise LSMError("the map has no ground-truth labels", path=args.map, field="--gt")
     truth = query.resolve_truth(m, res.text, tp)

@@ -32,6 +32,7 @@ Public entry points (stable; bench/scale.py calls them): :func:`basis`, :func:`t
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
 import logging
@@ -113,6 +114,36 @@ class Stats:
 _STATS = threading.local()
 _BUILD_LOCK = threading.Lock()
 _SUSPENDED = threading.local()
+_NO_BUILD = threading.local()  # see without_build
+_BUILDS: set[threading.Thread] = set()  # background builds running
+_STOP = threading.Event()  # set at exit: a background build stops at its next block
+
+
+class _Stopped(Exception):
+    pass
+
+
+@contextmanager
+def without_build():
+    """Within this block (in this thread), masks use a basis already made or cached but never start
+    making one: for a one-shot `lsm query`, which would exit before the basis is done, having spent a
+    core and the memory of a pass on it (the dashboard and bench/fastpath.py make it)."""
+    depth = getattr(_NO_BUILD, "depth", 0)
+    _NO_BUILD.depth = depth + 1
+    try:
+        yield
+    finally:
+        _NO_BUILD.depth = depth
+
+
+@atexit.register
+def _stop_builds() -> None:
+    """At exit, stop a background build at its next block and wait for it: a daemon thread left inside a
+    BLAS call (the basis's eigendecomposition) when the process exits hangs the exit in OpenBLAS's
+    shutdown (seen with `lsm query`, whose build thread was still running)."""
+    _STOP.set()
+    for t in list(_BUILDS):
+        t.join(timeout=60)
 
 
 @contextmanager
@@ -170,7 +201,10 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
                 return b
         finally:
             _BUILD_LOCK.release()
-        threading.Thread(target=_background, args=(m, use_cache), name="lsm-fastpath-basis", daemon=True).start()
+        if not getattr(_NO_BUILD, "depth", 0) and not _STOP.is_set():
+            t = threading.Thread(target=_background, args=(m, use_cache), name="lsm-fastpath-basis", daemon=True)
+            _BUILDS.add(t)
+            t.start()
         return None
     with _BUILD_LOCK:
         if m._fastpath is not None:
@@ -194,8 +228,12 @@ def _background(m: LatentMap, use_cache: bool) -> None:
     only means the full product is used a while longer."""
     try:
         basis(m, use_cache=use_cache)
+    except _Stopped:
+        pass
     except Exception as e:  # noqa: BLE001 - never fatal: masks fall back to the full product
         log.info("fast-path basis not made (%s)", e)
+    finally:
+        _BUILDS.discard(threading.current_thread())
 
 
 def _build(m: LatentMap, start: Callable | None = None) -> Basis:
@@ -249,6 +287,8 @@ def _build(m: LatentMap, start: Callable | None = None) -> Basis:
     # coords are Z itself: c . y is then computed in float32 from exactly these values
     step = max(1, BUILD_BLOCK_BYTES // (d * f.itemsize * CHUNK_ROWS)) * CHUNK_ROWS
     for s0 in range(0, n, step):
+        if _STOP.is_set() and threading.current_thread() in _BUILDS:
+            raise _Stopped  # the process exits (see _stop_builds)
         e0 = min(n, s0 + step)
         cb = products.dot(f[s0:e0], B)  # (rows, k) float32: the same kernel as every product
         block[:] = [s0, cb]
