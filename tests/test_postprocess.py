@@ -425,3 +425,27 @@ def _dense(occ: np.ndarray, idx: np.ndarray, mask: np.ndarray) -> np.ndarray:
     out = np.zeros(occ.shape, bool)
     out[tuple(idx[mask].T)] = True
     return out
+
+
+def test_native_structures_equal_numpys(monkeypatch):
+    """The native neighbour table and tile cut (backend/kernels/postprocess.c) are the numpy ones,
+    array for array and in the same order (so the sums are added in the same order too)."""
+    module = sys.modules["backend.query.postprocess"]
+    monkeypatch.setenv("LSM_NATIVE_POSTPROCESS", "1")
+    if module._native() is None:
+        pytest.skip("no C compiler: the native loops are not built here")
+    rng = np.random.default_rng(3)
+    occ = rng.random((90, 70, 30)) < 0.05
+    occ[:, :, 0] = occ[:, 0, :] = True
+    idx = np.argwhere(occ) + np.array([-40, 7, 1000])
+    built = {}
+    for way in ("1", "0"):
+        monkeypatch.setenv("LSM_NATIVE_POSTPROCESS", way)
+        g = module._Graph(_map(idx, 0.02))
+        built[way] = (g, {r: module._Tiles(g.loc, r) for r in (1, 2, 6)})
+    (gn, tn), (gp, tp) = built["1"], built["0"]
+    assert np.array_equal(gn.nbr, gp.nbr) and (gn.nbr >= 0).sum() > len(idx)
+    for r in tn:
+        for name in ("own", "tpos", "slot", "pack", "row", "starts", "count", "targets", "tstarts", "perm"):
+            assert np.array_equal(getattr(tn[r], name), getattr(tp[r], name)), (r, name)
+        assert len(set(tn[r].perm.tolist())) > 1  # tiles of more than one pass order

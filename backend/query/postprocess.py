@@ -194,15 +194,21 @@ class _Graph:
         keys = _linear(loc, dims)
         n = len(keys)
         # nbr[i, j]: the row of voxel i's neighbour along +x, +y, +z (j = 0, 1, 2) and -x, -y, -z (3, 4, 5), or -1
-        self.nbr = nbr = np.full((n, 6), -1, dtype=np.int32 if n < 2 ** 31 else np.int64)
-        if n > 1:
-            src = np.flatnonzero(keys[1:] == keys[:-1] + 1)  # +z: the next key when it is adjacent
-            nbr[src, 2], nbr[src + 1, 5] = src + 1, src
-        for j, s in ((0, int(dims[1] * dims[2])), (1, int(dims[2]))):
-            q = keys + s
-            i = np.minimum(np.searchsorted(keys, q), n - 1)
-            src = np.flatnonzero(keys[i] == q)
-            nbr[src, j], nbr[i[src], j + 3] = i[src], src
+        lib = _native()
+        if lib is not None and n < 2 ** 31:  # one merge walk per axis
+            self.nbr = np.empty((n, 6), dtype=np.int32)
+            keys = np.ascontiguousarray(keys, dtype=np.int64)
+            lib.lsm_neighbours(keys.ctypes.data, n, int(dims[1] * dims[2]), int(dims[2]), self.nbr.ctypes.data)
+        else:  # two binary searches of the sorted keys, the z neighbours by adjacency
+            self.nbr = nbr = np.full((n, 6), -1, dtype=np.int32 if n < 2 ** 31 else np.int64)
+            if n > 1:
+                src = np.flatnonzero(keys[1:] == keys[:-1] + 1)  # +z: the next key when it is adjacent
+                nbr[src, 2], nbr[src + 1, 5] = src + 1, src
+            for j, s in ((0, int(dims[1] * dims[2])), (1, int(dims[2]))):
+                q = keys + s
+                i = np.minimum(np.searchsorted(keys, q), n - 1)
+                src = np.flatnonzero(keys[i] == q)
+                nbr[src, j], nbr[i[src], j + 3] = i[src], src
         self._lock = threading.Lock()
         self._tiles: dict[int, _Tiles] = {}
         self._occ: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -317,7 +323,14 @@ class _Tiles:
     def __init__(self, loc: np.ndarray, radius: int):
         self.radius = radius
         self.b = b = max(16, 6 * radius)
-        self.p = p = b + 2 * radius
+        self.p = b + 2 * radius
+        hi = loc.max(axis=0).astype(np.int64) if len(loc) else np.zeros(3, np.int64)
+        tdims = (hi + b) // b + 2  # tile indices >= 1 (coordinates + b), one empty tile beyond the last
+        lib = _native()
+        if (lib is not None and loc.dtype == np.int32 and int(hi.max()) + b < 2 ** 31 and b < 2 ** 15
+                and len(loc) < 2 ** 31 and float(np.prod(tdims.astype(np.float64))) <= _LUT_CELLS):
+            self._native_sources(lib, loc, tdims)
+            return
         small = int(loc.max(initial=0)) + b < 2 ** 31  # int32 arithmetic is several times faster
         loc = loc.astype(np.int32 if small else np.int64) + b  # tile indices >= 1: neighbours' indices >= 0
         tile = loc // b
@@ -326,7 +339,6 @@ class _Tiles:
         tdims = tile.max(axis=0).astype(np.int64) + 2
         _check_box(tdims)
         tkey = _linear(tile, tdims)
-        del tile
         tiles = np.unique(tkey)
         self.k = k = len(tiles)
         slot_of = _lookup(tiles, tdims)
@@ -362,9 +374,53 @@ class _Tiles:
         del rows, by
         self.starts = np.searchsorted(self.slot, np.arange(k + 1))
         self.count = np.diff(self.starts)
-        self.targets = np.argsort(self.own, kind="stable")  # voxels by their own tile
-        self.tstarts = np.searchsorted(self.own[self.targets], np.arange(k + 1))
+        self._finish()
+
+    def _native_sources(self, lib, loc: np.ndarray, tdims: np.ndarray) -> None:
+        """The same arrays as the numpy constructor, in the same order, from passes in C (the tiles
+        that hold voxels, counts per tile and offset, then the sources written in place: no sort)."""
+        n = len(loc)
+        loc = np.ascontiguousarray(loc, dtype=np.int32)
+        _check_box(tdims)
+        lut = np.zeros(int(np.prod(tdims)), dtype=np.int64)
+        td = np.ascontiguousarray(tdims, dtype=np.int64)
+        args = (loc.ctypes.data, n, self.b, self.radius, td.ctypes.data, lut.ctypes.data)
+        if lib.lsm_tile_sources(*args, -1, None, None, None, None, None, None, None) != 0:
+            raise LSMError("post-processing: a voxel's tile falls outside the tile box", field="postprocess")
+        tiles = np.flatnonzero(lut)
+        self.k = k = len(tiles)
+        lut[:] = -1
+        lut[tiles] = np.arange(k)
+        counts = np.zeros(k * 27, dtype=np.int64)
+        self.own = np.empty(n, dtype=np.int32)
+        self.tpos = np.empty((n, 3), dtype=np.int16)
+        if lib.lsm_tile_sources(*args, 0, counts.ctypes.data, self.own.ctypes.data, self.tpos.ctypes.data,
+                                None, None, None, None) != 0:
+            raise LSMError("post-processing: a voxel's tile falls outside the tile box", field="postprocess")
+        cursor = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        total = int(counts.sum())
+        self.slot = np.empty(total, dtype=np.int32)
+        self.pack = np.empty(total, dtype=np.int64)
+        self.row = np.empty(total, dtype=np.int32)
+        lib.lsm_tile_sources(*args, 1, counts.ctypes.data, self.own.ctypes.data, self.tpos.ctypes.data,
+                             cursor.ctypes.data, self.slot.ctypes.data, self.pack.ctypes.data, self.row.ctypes.data)
+        self.count = counts.reshape(k, 27).sum(axis=1)
+        self.starts = np.concatenate([[0], np.cumsum(self.count)]).astype(np.int64)
+        self._finish()
+
+    def _finish(self) -> None:
+        """The voxels by their own tile, and each tile's pass order from its sources."""
+        k, p = self.k, self.p
+        own = self.own.astype(np.uint16) if k < 2 ** 16 else self.own  # uint16: a radix sort
+        self.targets = np.argsort(own, kind="stable")  # voxels by their own tile
+        self.tstarts = np.concatenate([[0], np.cumsum(np.bincount(own, minlength=k))]).astype(np.int64)
         # the pass order of each tile, from its sources (in batches: the row tables are k p^2 cells)
+        lib = _native()
+        if lib is not None and p < 2 ** 15:
+            fill = np.zeros((k, 3), dtype=np.int64)
+            if lib.lsm_tile_fill(self.starts.ctypes.data, self.pack.ctypes.data, k, p, fill.ctypes.data) == 0:
+                self.perm = _perm_index(np.argsort(fill, axis=1, kind="stable"))
+                return
         self.perm = np.zeros(k, dtype=np.int64)
         most = max(1, _TABLE // (p * p))
         for t0 in range(0, k, most):
@@ -471,6 +527,12 @@ def _native_load():
         lib.lsm_spread.restype = ctypes.c_int
         lib.lsm_blur_tiles.argtypes = [ptr, i64, i64] + [ptr] * 9 + [i32, i32, i32, ptr]
         lib.lsm_blur_tiles.restype = ctypes.c_int
+        lib.lsm_neighbours.argtypes = [ptr, i64, i64, i64, ptr]
+        lib.lsm_neighbours.restype = None
+        lib.lsm_tile_sources.argtypes = [ptr, i64, i32, i32, ptr, ptr, ctypes.c_int] + [ptr] * 7
+        lib.lsm_tile_sources.restype = ctypes.c_int
+        lib.lsm_tile_fill.argtypes = [ptr, ptr, i64, i32, ptr]
+        lib.lsm_tile_fill.restype = ctypes.c_int
         return lib
     except Exception as e:  # never fatal: numpy computes the same steps
         log.warning("native post-processing loops not loaded (%s); using numpy", e)
