@@ -185,9 +185,9 @@ def basis(m: LatentMap, *, use_cache: bool = True, wait: bool = True) -> Basis |
 
     ``wait=False`` (what the masks use) never makes the caller wait for a build: it returns a basis
     already made or loaded from the cache, else None after starting the build in a background thread
-    (the query then uses the full product; the next one the basis). The thread is a daemon: a
-    one-shot `lsm query` exits without waiting for it (the dashboard, `lsm eval` and
-    bench/fastpath.py make the bases that later `lsm query` runs load).
+    (the query then uses the full product; the next one the basis), unless :func:`without_build`
+    is in force (a one-shot `lsm query`: the dashboard and bench/fastpath.py make the bases that
+    later `lsm query` runs load). At exit, a build still running stops at its next block.
     """
     b = m._fastpath
     if b is not None or not wait and not _BUILD_LOCK.acquire(blocking=False):
