@@ -375,8 +375,10 @@ def test_the_default_camera_of_a_new_tab_is_not_refined(big_dash, monkeypatch):
     near = dict(position=(1.0, 1.0, 0.8), look_at=(1.0, 1.05, 0.0))  # a corner of the room, from 0.8 m
     vc = ViewerClient(d.url, f"/viewer/s/{s.id}", **near)
     try:
-        moved = _wait(lambda: next((m for _, m, _, _ in _decoded(vc) if m.get("type") == "SetCameraPositionMessage"),
-                                   None), "the scene moves the new client's camera")
+        _wait(lambda: any(m.get("type") == "SetCameraPositionMessage" for _, m, _, _ in _decoded(vc)),
+              "the scene moves the new client's camera")
+        time.sleep(1.0)  # the last move is where the client ends up (a show and an attach may both move it)
+        moved = [m for _, m, _, _ in _decoded(vc) if m.get("type") == "SetCameraPositionMessage"][-1]
         looks = [m for _, m, _, _ in _decoded(vc) if m.get("type") == "SetCameraLookAtMessage"]
         vc.send_camera(**near)  # still the default camera (a report sent before the move arrived)
         time.sleep(2.0)

@@ -210,7 +210,7 @@ class MapGeometry:
     def shade(self) -> np.ndarray:
         """(N,) float32 light factor of every voxel (:func:`voxel_shade`), computed once per map."""
         if self._shade is None or self._shade_missing:
-            sh = voxel_shade(self.indices, self.points) if self.indices is not None \
+            sh = voxel_shade(self.indices, self.points, keys=self._sorted_keys()) if self.indices is not None \
                 else np.ones(len(self.points), np.float32)
             with self._lock:
                 self._shade, self._shade_missing = sh, 0
@@ -348,6 +348,16 @@ def _ceiling_z(m: LatentMap, points: np.ndarray) -> float | None:
     return float(np.percentile(z, 5)) - 0.5 * m.cell_size
 
 
+def _map_keys(m: LatentMap) -> tuple | None:
+    """The map's own sorted cell keys as :func:`voxel_shade` takes them ((keys, corner, shape): its voxel
+    lookup, built when it loaded), so the light needs no second sort of every voxel's key; None if absent."""
+    try:
+        keys, _, off, shape = m._index
+    except (AttributeError, ValueError, TypeError):
+        return None
+    return keys, np.asarray(off, np.int64), np.asarray(shape, np.int64)
+
+
 class GeometryCache:
     """:class:`MapGeometry` per loaded map, dropped with the map (weak keys): thread-safe."""
 
@@ -363,7 +373,8 @@ class GeometryCache:
         pts = np.ascontiguousarray(m.positions, dtype=np.float32)
         g = MapGeometry(pts, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64),
                         _ceiling_z(m, pts), np.asarray(m.indices),
-                        None if m.labels is None else np.asarray(m.labels), cell_size=float(m.cell_size))
+                        None if m.labels is None else np.asarray(m.labels), cell_size=float(m.cell_size),
+                        _keys=_map_keys(m))
         with self._lock:
             return self._by_map.setdefault(m, g)
 
