@@ -9,6 +9,7 @@ ceiling, the rows below a height cut and each voxel's light (:func:`voxel_shade`
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import weakref
 from collections import OrderedDict
@@ -216,7 +217,7 @@ class MapGeometry:
                 self._shade, self._shade_missing = sh, 0
         return self._shade
 
-    def shade_of(self, rows: np.ndarray | None) -> np.ndarray:
+    def shade_of(self, rows: np.ndarray | None, *, background: bool = False) -> np.ndarray:
         """The light factor of map ``rows`` only (None: every voxel): under a point budget the view
         draws a fraction of a large map, and its first picture should not wait for the light of
         the rest. Computed rows are kept (a per-map array, filled as rows are asked for)."""
@@ -230,13 +231,17 @@ class MapGeometry:
             if not self._shade_missing:
                 return sh[rows]
         if np.isnan(sh[rows]).any():
-            with self._shade_lock:  # one computation at a time: a second scene asking for the same rows (the
-                todo = np.unique(rows[np.isnan(sh[rows])])  # overview made at map load) waits, not computing twice
+            # one computation at a time: a second scene asking for the same rows (the overview made at map
+            # load) waits for it rather than computing them twice. Background work (``background``: a lower
+            # priority thread) never holds that lock: a request would wait for a thread starved of CPU
+            with contextlib.nullcontext() if background else self._shade_lock:
+                todo = np.unique(rows[np.isnan(sh[rows])])
                 if len(todo):
                     val = voxel_shade(self.indices, self.points, rows=todo, keys=self._sorted_keys())
                     with self._lock:
-                        sh[todo] = val
-                        self._shade_missing -= len(todo)
+                        fresh = np.isnan(sh[todo])
+                        sh[todo[fresh]] = val[fresh]
+                        self._shade_missing -= int(fresh.sum())
         return sh[rows]
 
     def _sorted_keys(self):

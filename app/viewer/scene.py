@@ -631,7 +631,7 @@ class Scene:
             for k in range(0, len(order), CHUNK):
                 chunk = np.sort(order[k:k + CHUNK])
                 if self._shaded:
-                    c._geom.shade_of(chunk)  # the chunk's light, before the lock: a query never waits for it
+                    c._geom.shade_of(chunk, background=True)  # before the lock: a query never waits for it
                 with self._lock:
                     if gen != self._refine_gen or c not in self._clouds:
                         return
@@ -1195,7 +1195,7 @@ class Viewer:
         hundreds a whole 2.5M-voxel map's would take), for the nodes a query or a refinement adds later."""
         g = self.geometry(m)
         for k in range(0, m.n, chunk):
-            g.shade_of(np.arange(k, min(m.n, k + chunk)))
+            g.shade_of(np.arange(k, min(m.n, k + chunk)), background=True)
 
     # -------------------------------------------------------------- callbacks
     def on_connect(self, func: Callable[[str | None, Any], None]) -> Callable:
