@@ -48,13 +48,13 @@ def _mapping(a: np.ndarray) -> tuple[mmap.mmap, int] | None:
 
 def _drop(mm: mmap.mmap, lo: int, hi: int) -> None:
     """DONTNEED the whole pages inside bytes lo:hi of ``mm`` (pages shared with a neighbour stay)."""
-    lo = -(-lo // PAGE) * PAGE
-    hi = min(hi, len(mm)) // PAGE * PAGE
-    if hi > lo:
-        try:
+    try:
+        lo = -(-lo // PAGE) * PAGE
+        hi = min(hi, len(mm)) // PAGE * PAGE
+        if hi > lo:
             mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
-        except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
-            pass
+    except (OSError, ValueError):  # closed or not supported: only the memory accounting differs
+        pass
 
 
 def releaser(a: np.ndarray) -> Callable[[int, int], None] | None:
