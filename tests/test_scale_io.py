@@ -317,6 +317,7 @@ def test_the_resolution_sweep_revoxelises_a_mapped_map_a_block_at_a_time(mapped_
 
     p, _ = mapped_200mb
     m = read_map(p, mmap=True)
+    revoxelise(LatentMap(m.indices[:2000], np.array(m.features[:2000]), m.cell_size), 0.1)  # code pages of the libraries
     m.release_pages()
     base = _rss_file()
     peak, after, a = _peak_rss_file_during(lambda: revoxelise(_ReleasingMap(m), 0.1))
