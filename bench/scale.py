@@ -470,6 +470,26 @@ def measure_query(size: Size, path: Path, maps_dir: Path, t_read: float) -> list
     return out
 
 
+def gemm_peak() -> float:
+    """FLOP/s of float32 matrix products on this machine (torch.mm of two 2048 x 2048 matrices on
+    every core, the best of five): the arithmetic limit of a product with many columns."""
+    import torch
+
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    saved = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)
+    try:
+        torch.mm(a, b)
+        best = float("inf")
+        for _ in range(5):
+            t = time.perf_counter()
+            torch.mm(a, b)
+            best = min(best, time.perf_counter() - t)
+    finally:
+        torch.set_num_threads(saved)
+    return 2.0 * 2048 ** 3 / best
+
+
 def _timed(fn, repeat: int = 2) -> tuple[float, object]:
     """(best wall seconds of ``repeat`` calls, the last result); :data:`LAST_CPU` = the process's CPU
     seconds (all threads) of that best call."""
@@ -508,6 +528,17 @@ def measure_fastpath(size: Size, path: Path, t_read: float) -> list[dict]:
         dt, _ = _timed(lambda: run(m, QueryParams(QUERY, mode=mode), enc))
         out.append(figure(f"{size.name} query {mode} (in process)", dt, "s", 1.5 * t_read,
                           ref=f"= {dt / t_read:.2f}x (CPU {LAST_CPU:.2f} s)"))
+        if mode == "segmentation":  # every candidate's score: a GEMM, bounded by arithmetic, not by the read
+            from backend.query import label_candidates
+
+            k = len(label_candidates(m, "mpcat40")[0])
+            flop = 2.0 * m.n * m.dim * k
+            peak = gemm_peak()
+            floor = flop / peak
+            print(f"    segmentation = {k} candidates' scores: {flop / 1e9:.0f} GFLOP; at this machine's float32 "
+                  f"GEMM peak ({peak / 1e9:.0f} GFLOP/s, torch.mm of 2048^2 matrices on every core) >= {floor:.2f} s = "
+                  f"{floor / t_read:.2f}x the read; measured {dt / floor:.2f}x that floor. The dashboard keeps "
+                  f"each map's segmentation: its later queries cost a look-up (the serve section).", flush=True)
     if fastpath is None:
         print("  fast path: not available (backend.query.fastpath is missing)")
         return out
