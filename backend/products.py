@@ -414,14 +414,27 @@ def _native_build() -> Path | None:
     """The compiled kernels (cached per source, compiler and flags); None if they cannot be built."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return None
-    return native_library("dot", _native_source())
+    return _compiled("dot", _native_source())
 
 
-def native_library(name: str, src: str) -> Path | None:
+def native_library(name: str, src: str):
+    """The ctypes library compiled from C source ``src`` (:func:`_compiled`), loaded; None when it
+    cannot be built. A private build's folder is removed once the library is loaded. Also the 3d
+    post-processing's loops (backend/query/postprocess.py)."""
+    path = _compiled(name, src)
+    if path is None:
+        return None
+    lib = ctypes.CDLL(str(path))
+    if path.parent.name.startswith("lsm-native-"):  # a private build: loaded, so no longer needed
+        shutil.rmtree(path.parent, ignore_errors=True)
+    return lib
+
+
+def _compiled(name: str, src: str) -> Path | None:
     """The shared library compiled from C source ``src`` with the system C compiler, cached as
     ``{name}-{hash of source, compiler, flags and platform}.so`` in $LSM_CACHE_DIR or the user cache
     (a private temporary folder when that is not writable); None without a compiler or on a
-    non-POSIX system. Also the 3d post-processing's loops (backend/query/postprocess.py)."""
+    non-POSIX system."""
     if os.name != "posix":
         return None
     cc = shlex.split(os.environ.get("CC", "")) or [shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")]
@@ -483,13 +496,10 @@ def _native_load() -> _Kernels | None:
     if os.environ.get("LSM_NATIVE_DOT", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
     try:
-        path = _native_build()
-        if path is None:
+        lib = native_library("dot", _native_source()) if platform.machine().lower() in ("x86_64", "amd64") else None
+        if lib is None:
             log.info("native dot kernels unavailable (no C compiler or not x86-64); using torch")
             return None
-        lib = ctypes.CDLL(str(path))
-        if path.parent.name.startswith("lsm-native-"):  # a private build: loaded, so no longer needed
-            shutil.rmtree(path.parent, ignore_errors=True)
         lib.lsm_level.restype = ctypes.c_int
         level = lib.lsm_level()
         forced = os.environ.get("LSM_NATIVE_ISA", "").strip()  # "256" forces AVX2 (tests)

@@ -22,10 +22,10 @@ Where the steps run (``PostProcess.where``):
 from __future__ import annotations
 
 import ctypes
+import functools
 import itertools
 import logging
 import os
-import shutil
 import threading
 from importlib import resources
 
@@ -495,33 +495,22 @@ class _Tiles:
         parallel_blocks(len(cut) - 1, 1, job)
 
 
-_NATIVE = None  # None: not tried yet; False: unavailable; else the library
-_NATIVE_LOCK = threading.Lock()
-
-
 def _native():
     """The native loops (backend/kernels/postprocess.c), built on first use; None if unavailable or
     switched off (``LSM_NATIVE_POSTPROCESS=0``; then numpy runs the same steps, same masks)."""
-    global _NATIVE
     if os.environ.get("LSM_NATIVE_POSTPROCESS", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
-    if _NATIVE is None:
-        with _NATIVE_LOCK:
-            if _NATIVE is None:
-                _NATIVE = _native_load() or False
-    return _NATIVE or None
+    return _native_load()
 
 
+@functools.cache  # once per process (two first callers at once may both load it: the same library)
 def _native_load():
     try:
         src = resources.files("backend").joinpath("kernels/postprocess.c").read_text(encoding="utf-8")
-        path = native_library("postprocess", src)
-        if path is None:
+        lib = native_library("postprocess", src)
+        if lib is None:
             log.info("native post-processing loops unavailable (no C compiler); using numpy")
             return None
-        lib = ctypes.CDLL(str(path))
-        if path.parent.name.startswith("lsm-native-"):  # a private build: loaded, so no longer needed
-            shutil.rmtree(path.parent, ignore_errors=True)
         ptr, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int32
         lib.lsm_spread.argtypes = [ptr, i64, ptr, ptr, i32, ptr]
         lib.lsm_spread.restype = ctypes.c_int
