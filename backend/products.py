@@ -240,14 +240,16 @@ def _native_kernel(features: np.ndarray, v: np.ndarray, *, any_size: bool = Fals
     return nat
 
 
-def _native_dot(nat: _Kernels, features: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
+def _native_dot(nat: _Kernels, features: np.ndarray, v: np.ndarray, out: np.ndarray, *,
+                serial: bool = False) -> np.ndarray:
     """``features @ v`` into ``out`` with the native kernels. Every output value is one row's sum
     in a fixed order that depends on D and K only (not on the row's position or its block), which
-    is what makes :func:`dot_rows` exact."""
+    is what makes :func:`dot_rows` exact. ``serial``: in this thread (a caller already on the
+    workers)."""
     n, d = features.shape
     k = 1 if v.ndim == 1 else v.shape[1]
     if k > NATIVE_MAX_K:
-        return _native_gemm(nat, features, v, out=out)
+        return _native_gemm(nat, features, v, out=out, serial=serial)
     a, lda = features.ctypes.data, features.strides[0] // features.itemsize
     po = out.ctypes.data
     rows = _native_rows(features)
@@ -265,7 +267,10 @@ def _native_dot(nat: _Kernels, features: np.ndarray, v: np.ndarray, out: np.ndar
         def job(s: int, e: int) -> None:
             tmp = _buffer(1, d)  # held while the kernel writes into it
             mk(a, lda, pw, po, s, e, d, k, tmp.data_ptr())
-    _run_blocks(n, rows, job, features)
+    if serial:
+        job(0, n)
+    else:
+        _run_blocks(n, rows, job, features)
     return out
 
 
@@ -301,11 +306,14 @@ def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarra
     srt = rows[order]
     span = max(1, GATHER_SPAN_BYTES // max(1, features.strides[0]))
     cuts = np.searchsorted(srt, np.arange(int(srt[0]) // span * span, int(srt[-1]) + span, span))
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        if b > a:
+    spans = [(a, b) for a, b in zip(cuts[:-1].tolist(), cuts[1:].tolist()) if b > a]
+
+    def job(i0: int, i1: int) -> None:  # spans over the workers: each writes its own rows of out
+        for a, b in spans[i0:i1]:
             part = np.empty((b - a,) + v.shape[1:], np.float32)
-            out[order[a:b]] = _native_dot(nat, np.take(features, srt[a:b], axis=0), v, part)
+            out[order[a:b]] = _native_dot(nat, np.take(features, srt[a:b], axis=0), v, part, serial=True)
             drop(int(srt[a]), int(srt[b - 1]) + 1)
+    _run_plain(len(spans), 1, job)
     return out
 
 
@@ -550,7 +558,7 @@ def _native_selftest(ker: _Kernels) -> bool:
 
 
 def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int | None = None,
-                 out: np.ndarray | None = None) -> np.ndarray:
+                 out: np.ndarray | None = None, serial: bool = False) -> np.ndarray:
     """features @ v (D, K) with the AVX-512 GEMM kernel, row blocks over the workers."""
     n, d = features.shape
     k = v.shape[1]
@@ -569,7 +577,11 @@ def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int |
         pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC)
         mm(a, lda, pw, kp, po, s, e, d, k, None if buf is None else buf.data_ptr(), rb, pad.data_ptr())
 
-    _run_blocks(n, rows or _native_rows(features), job, features)
+    if serial:
+        for s in range(0, n, rows or _native_rows(features)):
+            job(s, min(n, s + (rows or _native_rows(features))))
+    else:
+        _run_blocks(n, rows or _native_rows(features), job, features)
     return out
 
 
