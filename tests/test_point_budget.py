@@ -385,6 +385,8 @@ def test_the_default_camera_of_a_new_tab_is_not_refined(big_dash, monkeypatch):
         assert s.scene.points_state()["detail"] == 0 and not any(
             k.startswith("/maps/m0_detail") for k in _clouds(vc))
         vc.send_camera(moved["position"], looks[-1]["look_at"])  # the client got to the preset
+        # (viser's camera callbacks read the handle's latest pose: the next report only once this one counted)
+        _wait(lambda: not s.scene._placing, "the report at the preset's pose counted")
         vc.send_camera(**near)  # and the user zooms in: now refined
         _wait(lambda: s.scene.points_state()["detail"] > 0, "the zoomed view refined")
     finally:

@@ -82,6 +82,15 @@ _REFINER = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lsm-refine",
                               initializer=background_thread)  # never on a request's thread
 
 
+def _background(fn: Callable, *args) -> None:
+    """Run ``fn(*args)`` on the refiner's threads; an error is logged (a future's exception is otherwise lost)."""
+    def done(f) -> None:
+        e = f.exception()
+        if e is not None:
+            log.error("3D view background work %s failed", getattr(fn, "__name__", fn), exc_info=e)
+    _REFINER.submit(fn, *args).add_done_callback(done)
+
+
 def check_budget(points: Any) -> int:
     """The point budget as an int, or the LSMError of a bad one (names the CLI option and the API field)."""
     try:
@@ -537,7 +546,7 @@ class Scene:
             if self._look_busy or not any(c._drawn is not None for c in self._clouds):
                 return
             self._look_busy = True
-        _REFINER.submit(self._look_worker)
+        _background(self._look_worker)
 
     def _arrived(self, client_id: int, pose: CameraPose) -> bool:
         """Whether ``pose`` is a client's own view: after the scene moved its camera (caller holds the lock),
@@ -608,7 +617,7 @@ class Scene:
         self._send_all(frozenset({"clouds"}))  # the dropped chunks go
         if not self._focus:
             return
-        _REFINER.submit(self._refine_worker, gen, dict(self._focus))
+        _background(self._refine_worker, gen, dict(self._focus))
 
     def _refine_worker(self, gen: int, focus: dict[int, np.ndarray]) -> None:
         for slot, rows in focus.items():
