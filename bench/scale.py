@@ -645,6 +645,9 @@ def measure_view_figures(size: Size, path: Path) -> list[dict]:
                   ref=f"({v.get('first_bytes', 0) / 1e6:.1f} MB sent)")]
     out.append(figure(f"{size.name} 3D view: colours after the answer", max(0.0, v["colours_after_answer_ms"]) / 1e3,
                       "s", 0.3, ref=f"(raw {v['colours_after_answer_ms']:+.0f} ms)"))
+    if v.get("burst_after_answer_ms") is not None:
+        note(f"{size.name} 3D view: the query's new points (last frame) after the answer",
+             max(0.0, v["burst_after_answer_ms"]) / 1e3, "s", f"(raw {v['burst_after_answer_ms']:+.0f} ms)")
     note(f"{size.name} 3D view: server time of that query", (v.get("query_server_ms") or 0) / 1e3, "s",
          "(first query of the tab)")
     print(f"    orange on screen {v['orange_after_answer_s']:.1f} s after the answer; drawn {v.get('shown')} of "

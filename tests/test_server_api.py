@@ -259,7 +259,8 @@ def test_viewer_clients_tied_to_their_session(dash):
             # both clients' cloud handles hold the map's one array of voxel centres, not a copy each
             ha = session_of(dash, a).scene._handles[ca.client_id][1]["/maps/m0"]
             hb = session_of(dash, b).scene._handles[cb.client_id][1]["/maps/m0"]
-            assert ha._impl.props.points is hb._impl.props.points is session_of(dash, a).scene.clouds[0]._points
+            c0 = session_of(dash, a).scene.clouds[0]  # (sent packed: relative to the node, float16 where exact enough)
+            assert ha._impl.props.points is hb._impl.props.points is c0._geom.packed(c0._points)[1]
             # a recolour reaches only its own session's client
             n_b = len(vb.raw())
             a.post("/api/colour", json={"colour_by": "gt"})
