@@ -124,16 +124,21 @@ class _Stopped(Exception):
 
 
 @contextmanager
+def _raised(flag: threading.local):
+    """A block within which ``flag.depth`` (per thread) is one higher: nested blocks count."""
+    depth = getattr(flag, "depth", 0)
+    flag.depth = depth + 1
+    try:
+        yield
+    finally:
+        flag.depth = depth
+
+
 def without_build():
     """Within this block (in this thread), masks use a basis already made or cached but never start
     making one: for a one-shot `lsm query`, which would exit before the basis is done, having spent a
     core and the memory of a pass on it (the dashboard and bench/fastpath.py make it)."""
-    depth = getattr(_NO_BUILD, "depth", 0)
-    _NO_BUILD.depth = depth + 1
-    try:
-        yield
-    finally:
-        _NO_BUILD.depth = depth
+    return _raised(_NO_BUILD)
 
 
 @atexit.register
@@ -146,17 +151,11 @@ def _stop_builds() -> None:
         t.join(timeout=60)
 
 
-@contextmanager
 def suspended():
     """Within this block (in this thread), :func:`applies` is False: masks come from the full product
     and no basis is made. For callers that compute every query's full scores anyway (the
     queryability stage of `lsm eval`): there the basis, its build and its coordinates are pure cost."""
-    depth = getattr(_SUSPENDED, "depth", 0)
-    _SUSPENDED.depth = depth + 1
-    try:
-        yield
-    finally:
-        _SUSPENDED.depth = depth
+    return _raised(_SUSPENDED)
 
 
 def last_stats() -> Stats:
