@@ -317,6 +317,23 @@ def dot_rows(features: np.ndarray, v: np.ndarray, rows: np.ndarray) -> np.ndarra
     return out
 
 
+def dot_reduce(features: np.ndarray, v: np.ndarray, rows: int, fn) -> bool:
+    """``fn(start, stop, values of rows start:stop of dot(features, v))`` for blocks of ``rows`` rows,
+    run on the product workers (each block's product in its worker's thread, then its reduction
+    there: a mask, an argmax; ``fn`` must only write rows start:stop of its outputs). The same
+    values bit for bit as :func:`dot`; pages of a mapped matrix are dropped as in :func:`dot`. False
+    (nothing run) where :func:`dot` is not row-independent."""
+    v = np.ascontiguousarray(v, dtype=np.float32)
+    nat = _native_kernel(features, v)
+    if nat is None:
+        return False
+
+    def job(s: int, e: int) -> None:
+        fn(s, e, _native_dot(nat, features[s:e], v, np.empty((e - s,) + v.shape[1:], np.float32), serial=True))
+    _run_blocks(features.shape[0], rows, job, features)
+    return True
+
+
 def dot_blocks(features: np.ndarray, v: np.ndarray, rows: int):
     """``dot(features, v)`` as (start, stop, values of rows start:stop) blocks of ``rows`` rows, bit
     for bit, so a caller that reduces each block (a mask, an argmax) never holds the whole (N, K)
@@ -393,12 +410,13 @@ NATIVE_BLOCK_BYTES = 2 << 20
 #   vector type, $W its width. A (rows, stride lda), w (d,), wt (k, d) (the columns of the right-hand
 #   side), y (rows, k) dense;
 # - dot_gemm.c, for K > NATIVE_MAX_K on AVX-512: a register-blocked GEMM (MR rows x up to 64 columns of
-#   accumulators, W in KC-row slices that stay in L1), on float16 rows converted into an L2-sized buffer
-#   first. ~1.2x faster than conversion + MKL for K = 40 (MKL packs every block again before multiplying).
+#   accumulators, W in KC-row slices of 768 rows that stay in L2, so a 512- or 768-d row is read once, and
+#   the next micro-panel's rows prefetched), on float16 rows converted into an L2-sized buffer first.
+#   For K = 40 on 768-d float32 rows: 111 GFLOP/s a core against MKL's 74 (a 2048^2 product: 160-167).
 _KERNEL_FILES = ("dot_common.c", "dot_rows.c", "dot_gemm.c")
 # Rows of float16 converted at a time for the GEMM kernel (about 384 KB of float32: L2-resident).
 NATIVE_GEMM_BUF_BYTES = 384 << 10
-_NATIVE_GEMM_KC, _NATIVE_GEMM_MR = 256, 8
+_NATIVE_GEMM_KC, _NATIVE_GEMM_MR = 768, 8
 
 _NATIVE_ISAS = {2: dict(S="512", T="T512", V="__m512", W="16"), 1: dict(S="256", T="T256", V="__m256", W="8")}
 

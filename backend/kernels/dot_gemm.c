@@ -1,6 +1,6 @@
 
 #include <string.h>
-#define KC 256
+#define KC 768
 #define MRS 8 /* rows per micro-panel for up to 48 columns; 6 for 64 (24 accumulators of 32 registers) */
 
 #define MICRO(NV, M)                                                                                \
@@ -13,6 +13,8 @@ T512 static void micro_##NV(const float *a, int64_t lda, const float *wp, int64_
         acc[r][v] = (acc_in && r < rows) ? _mm512_maskz_loadu_ps(mk, y + r * ldy + 16 * v) : _mm512_setzero_ps(); \
     }                                                                                               \
     for (int64_t j = 0; j < kc; j++) {                                                              \
+        if ((j & 15) == 0)                                                                          \
+            for (int r = 0; r < M; r++) _mm_prefetch((const char *)(a + (r + M) * lda + j), _MM_HINT_T0); \
         __m512 w[NV];                                                                               \
         for (int v = 0; v < NV; v++) w[v] = _mm512_loadu_ps(wp + j * ldw + 16 * v);                 \
         for (int r = 0; r < M; r++) {                                                               \
