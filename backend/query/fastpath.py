@@ -71,6 +71,7 @@ BUILD_BLOCK_BYTES = 64 << 20  # features per block of the basis's pass (its coor
 RECHECK_FULL = 0.12
 PILOT_ROWS = 4096  # rows of the pilot block that estimates the unsure fraction
 FULL_ROWS = 1 << 17  # rows per block where the full product decides (its (rows, K) values, never (N, K))
+REDUCE_ROWS = 4096  # rows per block where it decides every row: each worker reduces its own blocks
 SPOT_ROWS = 64  # rows of a cached basis checked against the map when it is loaded
 _U = 2.0 ** -24  # unit roundoff of float32
 
@@ -512,6 +513,11 @@ def _full(m: LatentMap, v: np.ndarray, exact: Callable, out: np.ndarray, rows: n
     full product in blocks of :data:`FULL_ROWS` rows (the same values, bit for bit: the product is
     row-independent wherever the fast path applies), so no (N, K) matrix is held: 410 MB for
     segmentation's 41 candidates on 2.5M voxels."""
+    if rows is None:  # each worker multiplies its blocks and reduces them (no serial reduction between blocks)
+        def reduce(s: int, e: int, d: np.ndarray) -> None:
+            out[s:e] = exact(d, slice(s, e))
+        if products.dot_reduce(m.features, v, REDUCE_ROWS, reduce):
+            return
     blocks = products.dot_blocks(m.features, v, FULL_ROWS)
     if blocks is None:  # not row-independent (never where applies() holds): one product
         d = products.dot(m.features, v)
