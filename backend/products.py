@@ -595,11 +595,12 @@ def _native_gemm(ker: _Kernels, features: np.ndarray, v: np.ndarray, rows: int |
         pad = _buffer(_NATIVE_GEMM_MR, _NATIVE_GEMM_KC)
         mm(a, lda, pw, kp, po, s, e, d, k, None if buf is None else buf.data_ptr(), rb, pad.data_ptr())
 
+    step = rows or _native_rows(features)
     if serial:
-        for s in range(0, n, rows or _native_rows(features)):
-            job(s, min(n, s + (rows or _native_rows(features))))
+        for s in range(0, n, step):
+            job(s, min(n, s + step))
     else:
-        _run_blocks(n, rows or _native_rows(features), job, features)
+        _run_blocks(n, step, job, features)
     return out
 
 

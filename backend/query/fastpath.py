@@ -516,23 +516,17 @@ def _full(m: LatentMap, v: np.ndarray, exact: Callable, out: np.ndarray, rows: n
     if rows is None:  # each worker multiplies its blocks and reduces them (no serial reduction between blocks)
         def reduce(s: int, e: int, d: np.ndarray) -> None:
             out[s:e] = exact(d, slice(s, e))
-        if products.dot_reduce(m.features, v, REDUCE_ROWS, reduce):
-            return
+        if not products.dot_reduce(m.features, v, REDUCE_ROWS, reduce):  # not row-independent: one product
+            out[:] = exact(products.dot(m.features, v), slice(None))
+        return
     blocks = products.dot_blocks(m.features, v, FULL_ROWS)
     if blocks is None:  # not row-independent (never where applies() holds): one product
-        d = products.dot(m.features, v)
-        if rows is None:
-            out[:] = exact(d, slice(None))
-        else:
-            out[rows] = exact(d[rows], rows)
+        out[rows] = exact(products.dot(m.features, v)[rows], rows)
         return
     for s, e, d in blocks:
-        if rows is None:
-            out[s:e] = exact(d, slice(s, e))
-        else:
-            r = rows[np.searchsorted(rows, s):np.searchsorted(rows, e)]
-            if len(r):
-                out[r] = exact(d[r - s], r)
+        r = rows[np.searchsorted(rows, s):np.searchsorted(rows, e)]
+        if len(r):
+            out[r] = exact(d[r - s], r)
 
 
 def _tensor(a: np.ndarray) -> torch.Tensor:

@@ -230,8 +230,24 @@ class _Graph:
         return t
 
     def blur(self, x: np.ndarray, sigma: float, radius: int, truncate: float) -> np.ndarray:
-        """r = G*x / G*occupied at every voxel (sorted order), 0 where no voxel of ``x`` is within
-        ``radius`` (see :func:`_normalised_blur`)."""
+        """r = G*x / G*occupied at every voxel (sorted order), G the Gaussian of ``sigma`` cells
+        truncated at ``radius`` cells per axis, zero outside the occupied set: what
+        scipy.ndimage.gaussian_filter(mode="constant") gives on the dense grid, divided. 0 where no
+        voxel of ``x`` is within ``radius``.
+
+        Space is cut into tiles of side B = max(16, 6 radius); a tile holding a voxel within
+        ``radius`` of the mask is blurred from the voxels of its tile grown by ``radius`` (the
+        sources), separably: a pass along one axis over the rows of that grown tile that hold a
+        non-zero value (keeping the tile's interior along that axis), then along a second, then the
+        sums along the third read at the tile's voxels only. The axis along which the tile's voxels
+        fill the most rows (a surface's normal) goes last, so a surface stays a surface until the
+        final sums and the work follows the occupied voxels, not the tiles' volume. A tile whose
+        sources all lie in the mask has ratio 1. The mask's term G*mask is made from the mask's
+        voxels only, or, in a tile where most sources are in the mask, as G*occupied - G*(occupied
+        outside the mask) from the others; the occupancy term G*occupied depends on the voxels alone
+        and is made once per map, blur size and tile (:meth:`occupancy`), so later queries do not pay
+        it again.
+        """
         n = len(x)
         r = np.zeros(n)
         if radius == 0 or not x.any():
@@ -259,7 +275,6 @@ class _Graph:
         sel = part[t.own]
         r[sel] = num[sel] / den[sel]  # den >= w[radius]^3 > 0: a voxel is its own source
         return r
-
 
     def occupancy(self, sigma: float, radius: int, truncate: float, tiles: np.ndarray | None = None) -> np.ndarray:
         """G*O at every voxel (sorted order) of the ``tiles`` (bool per tile of :meth:`tiles`;
@@ -318,7 +333,7 @@ class _Tiles:
     """Space cut into tiles of side B = max(16, 6 radius) over a map's occupied voxels ``loc``
     (coordinates >= 1): each tile's sources (the voxels of the tile grown by ``radius``: its own,
     and its neighbours' within ``radius`` of it) sorted by tile, with their positions in the grown
-    tile, and the pass order of each tile (see :func:`_normalised_blur`). Mask-independent."""
+    tile, and the pass order of each tile (see :meth:`_Graph.blur`). Mask-independent."""
 
     def __init__(self, loc: np.ndarray, radius: int):
         self.radius = radius
@@ -326,18 +341,17 @@ class _Tiles:
         self.p = b + 2 * radius
         hi = loc.max(axis=0).astype(np.int64) if len(loc) else np.zeros(3, np.int64)
         tdims = (hi + b) // b + 2  # tile indices >= 1 (coordinates + b), one empty tile beyond the last
+        _check_box(tdims)
+        small = int(hi.max()) + b < 2 ** 31  # int32 arithmetic is several times faster
         lib = _native()
-        if (lib is not None and loc.dtype == np.int32 and int(hi.max()) + b < 2 ** 31 and b < 2 ** 15
-                and len(loc) < 2 ** 31 and float(np.prod(tdims.astype(np.float64))) <= _LUT_CELLS):
+        if (lib is not None and loc.dtype == np.int32 and small and b < 2 ** 15 and len(loc) < 2 ** 31
+                and float(np.prod(tdims.astype(np.float64))) <= _LUT_CELLS):
             self._native_sources(lib, loc, tdims)
             return
-        small = int(loc.max(initial=0)) + b < 2 ** 31  # int32 arithmetic is several times faster
         loc = loc.astype(np.int32 if small else np.int64) + b  # tile indices >= 1: neighbours' indices >= 0
         tile = loc // b
         rem = (loc - tile * b).astype(np.int16 if b < 2 ** 15 else np.int64)
         del loc
-        tdims = tile.max(axis=0).astype(np.int64) + 2
-        _check_box(tdims)
         tkey = _linear(tile, tdims)
         tiles = np.unique(tkey)
         self.k = k = len(tiles)
@@ -381,7 +395,6 @@ class _Tiles:
         that hold voxels, counts per tile and offset, then the sources written in place: no sort)."""
         n = len(loc)
         loc = np.ascontiguousarray(loc, dtype=np.int32)
-        _check_box(tdims)
         lut = np.zeros(int(np.prod(tdims)), dtype=np.int64)
         td = np.ascontiguousarray(tdims, dtype=np.int64)
         args = (loc.ctypes.data, n, self.b, self.radius, td.ctypes.data, lut.ctypes.data)
@@ -573,31 +586,6 @@ def _close(g: _Graph, m: np.ndarray, k: int) -> np.ndarray:
     d = _spread(g, m, None, k + 1)
     grown = (d >= 0) & (d <= k)
     return grown & (_spread(g, d == k + 1, grown, k) < 0)
-
-
-def _normalised_blur(m: LatentMap, mask: np.ndarray, sigma: float, radius: int, truncate: float) -> np.ndarray:
-    """r = G*mask / G*occupied at every voxel of ``m`` (rows of the map), G the Gaussian of
-    ``sigma`` cells truncated at ``radius`` cells per axis, zero outside the occupied set: what
-    scipy.ndimage.gaussian_filter(mode="constant") gives on the dense grid, divided. 0 where no
-    mask voxel is within ``radius``.
-
-    Space is cut into tiles of side B = max(16, 6 radius); a tile holding a voxel within
-    ``radius`` of the mask is blurred from the voxels of its tile grown by ``radius`` (the
-    sources), separably: a pass along one axis over the rows of that grown tile that hold a
-    non-zero value (keeping the tile's interior along that axis), then along a second, then the
-    sums along the third read at the tile's voxels only. The axis along which the tile's voxels
-    fill the most rows (a surface's normal) goes last, so a surface stays a surface until the
-    final sums and the work follows the occupied voxels, not the tiles' volume. A tile whose
-    sources all lie in the mask has ratio 1. The mask's term G*mask is made from the mask's
-    voxels only, or, in a tile where most sources are in the mask, as G*occupied - G*(occupied
-    outside the mask) from the others; the occupancy term G*occupied depends on the voxels alone and is made once per
-    map, blur size and tile (:class:`_Graph`), so later queries do not pay it again.
-    """
-    g = _graph(m)
-    r = g.blur(np.asarray(mask, dtype=bool)[g.order], sigma, radius, truncate)
-    out = np.empty_like(r)
-    out[g.order] = r
-    return out
 
 
 _PERMS = tuple(itertools.permutations(range(3)))
